@@ -1,0 +1,1 @@
+"""bunny-teleop services. Each sub-package is one independently deployable service."""

@@ -1,0 +1,1 @@
+"""bunny-teleop common library: messages, codec, bus, service lifecycle, robot models."""
