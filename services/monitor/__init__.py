@@ -1,0 +1,1 @@
+"""monitor: which services are alive, their state, counters and loop timing."""

@@ -1,0 +1,337 @@
+"""A thin typed layer over zenoh-python: the only place that touches Zenoh.
+
+    with Bus.open(BusConfig(connect=["tcp/127.0.0.1:7447"]), name="arm-control") as bus:
+        pub = bus.publisher(keys.arm_command("left"), ArmJointCommand, qos=CONTROL)
+        frames = bus.latest(keys.HAND_FRAMES, HandTrackingFrame)      # control loops
+        bus.subscribe(keys.joint_state("left"), JointState, on_state)  # callbacks
+        bus.serve(keys.rpc("arm-control", "init"), ArmInitRequest, on_init)
+
+A malformed payload on any key is counted (``counters["rejected/<key>"]``), logged at a limited
+rate, and dropped: it never reaches a callback and never kills a subscriber. An exception in a
+user callback is caught, counted and logged the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Generic, Literal, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+from bunny.codec import DecodeError, decode, encode
+from bunny.logs import RateLimiter, fields
+from bunny.messages import CommandReply, Message
+
+M = TypeVar("M", bound=Message)
+R = TypeVar("R", bound=Message)
+
+log = logging.getLogger("bunny.bus")
+
+
+class BusError(RuntimeError):
+    """The bus could not do what was asked (open, request)."""
+
+
+class RequestError(BusError):
+    """A request got no valid reply: timeout, no server, an error reply or a bad payload."""
+
+
+# --------------------------------------------------------------------------- config
+class BusConfig(BaseModel):
+    """Where and how a service joins the bus.
+
+    Precedence: ``zenoh_config`` file (else ``$ZENOH_CONFIG``, else Zenoh's defaults), then
+    ``mode``/``connect``/``listen`` when set. Multicast scouting stays off unless enabled here.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["peer", "client", "router"] | None = "client"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+    zenoh_config: str | None = Field(default=None, description="Path of a Zenoh JSON5 config file")
+    multicast_scouting: bool = False
+    open_timeout_s: float = Field(default=5.0, gt=0, description="Give up joining after this long")
+
+    def to_zenoh(self) -> zenoh.Config:
+        path = self.zenoh_config or os.environ.get("ZENOH_CONFIG")
+        cfg = zenoh.Config.from_file(path) if path else zenoh.Config()
+        if self.mode is not None:
+            cfg.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(self.connect))
+        if self.listen:
+            cfg.insert_json5("listen/endpoints", json.dumps(self.listen))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        cfg.insert_json5("scouting/delay", "0")
+        # Stamp every sample at the source: receivers can measure age without trusting payloads.
+        cfg.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
+        if self.mode == "client" and self.connect:
+            cfg.insert_json5("connect/timeout_ms", json.dumps(int(self.open_timeout_s * 1000)))
+        return cfg
+
+
+# --------------------------------------------------------------------------- QoS
+@dataclass(frozen=True)
+class Qos:
+    """How a stream is sent."""
+
+    priority: zenoh.Priority
+    congestion: zenoh.CongestionControl
+    express: bool
+
+
+#: Commands and anything a control loop waits on: newest wins, never queued behind data.
+CONTROL = Qos(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.DROP, express=True)
+#: Measurements and everything the recorder must not lose: block rather than drop.
+DATA = Qos(zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK, express=False)
+#: Stats and status: droppable, low priority.
+BACKGROUND = Qos(zenoh.Priority.BACKGROUND, zenoh.CongestionControl.DROP, express=False)
+
+
+def encoding_of(cls: type[Message]) -> zenoh.Encoding:
+    return zenoh.Encoding(f"application/msgpack;{cls.SCHEMA}")
+
+
+# --------------------------------------------------------------------------- counters
+class Counters:
+    """Thread-safe named event counters (reported in ServiceStats)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+
+    def inc(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[name] = self._counts.get(name, 0) + n
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._counts.get(name, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+
+# --------------------------------------------------------------------------- handles
+@dataclass(frozen=True, slots=True)
+class Received(Generic[M]):
+    """A decoded message with when it was sent (source HLC stamp) and received, in ns."""
+
+    msg: M
+    key: str
+    sent_ns: int | None
+    received_ns: int
+
+    @property
+    def age_s(self) -> float:
+        return (time.time_ns() - (self.sent_ns or self.received_ns)) * 1e-9
+
+
+class Publisher(Generic[M]):
+    """Publishes messages of one type on one key."""
+
+    def __init__(self, zpub: zenoh.Publisher, cls: type[M], key: str, counters: Counters) -> None:
+        self._zpub = zpub
+        self._cls = cls
+        self.key = key
+        self._counters = counters
+
+    def put(self, msg: M) -> None:
+        if type(msg) is not self._cls:
+            raise TypeError(f"{self.key} carries {self._cls.__name__}, not {type(msg).__name__}")
+        self._zpub.put(encode(msg))
+        self._counters.inc(f"sent/{self.key}")
+
+    @property
+    def has_subscribers(self) -> bool:
+        return bool(self._zpub.matching_status.matching)
+
+    def close(self) -> None:
+        self._zpub.undeclare()
+
+
+class Latest(Generic[M]):
+    """Latest-only subscription (a ring of one): what a fixed-rate control loop reads.
+
+    :meth:`get` returns the newest valid message seen so far (or None), never blocks, and never
+    returns a message older than one already returned.
+    """
+
+    def __init__(self, bus: Bus, key: str, cls: type[M]) -> None:
+        self._bus = bus
+        self._cls = cls
+        self.key = key
+        self._sub = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._last: Received[M] | None = None
+
+    def get(self) -> Received[M] | None:
+        sample = self._sub.try_recv()
+        if sample is not None:
+            received = self._bus._decode(sample, self._cls)
+            if received is not None:
+                self._last = received
+        return self._last
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+# --------------------------------------------------------------------------- the bus
+class Bus:
+    """One Zenoh session with typed publishers, subscribers, request/reply and liveliness."""
+
+    def __init__(self, session: zenoh.Session, name: str, counters: Counters | None = None) -> None:
+        self.session = session
+        self.name = name
+        self.counters = counters or Counters()
+        self._limiter = RateLimiter(period_s=1.0)
+        self._handles: list[Any] = []
+        self._closed = False
+
+    @classmethod
+    def open(cls, config: BusConfig, name: str, counters: Counters | None = None) -> Bus:
+        """Join the bus. Raises BusError if no router answers within ``open_timeout_s``."""
+        try:
+            session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot join the bus ({config.mode}, connect={config.connect}): {exc}") from exc
+        return cls(session, name, counters)
+
+    # -- context manager: sessions are always closed (zenoh-python hangs at exit otherwise)
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for handle in reversed(self._handles):
+            try:
+                handle.undeclare()
+            except Exception:  # already gone with a failed session: nothing left to release
+                pass
+        self._handles.clear()
+        self.session.close()
+
+    # -- publish / subscribe
+    def publisher(self, key: str, cls: type[M], *, qos: Qos = DATA) -> Publisher[M]:
+        zpub = self.session.declare_publisher(
+            key,
+            encoding=encoding_of(cls),
+            priority=qos.priority,
+            congestion_control=qos.congestion,
+            express=qos.express,
+        )
+        self._handles.append(zpub)
+        return Publisher(zpub, cls, key, self.counters)
+
+    def subscribe(self, key: str, cls: type[M], callback: Callable[[Received[M]], None]) -> zenoh.Subscriber:
+        """Calls ``callback`` on a Zenoh thread for every valid message (never concurrently)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            received = self._decode(sample, cls)
+            if received is None:
+                return
+            try:
+                callback(received)
+            except Exception:
+                self._reject(str(sample.key_expr), "callback_error", "callback raised", exc_info=True)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._handles.append(sub)
+        return sub
+
+    def latest(self, key: str, cls: type[M]) -> Latest[M]:
+        latest = Latest(self, key, cls)
+        self._handles.append(latest._sub)
+        return latest
+
+    # -- request / reply
+    def serve(self, key: str, cls: type[M], handler: Callable[[M], Message]) -> zenoh.Queryable:
+        """Answer requests on ``key``; a bad request or a handler error gets an error reply."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload
+            try:
+                request = decode(payload.to_bytes() if payload is not None else b"", cls)
+            except DecodeError as exc:
+                self._reject(key, "rejected", str(exc))
+                query.reply_err(str(exc))
+                return
+            try:
+                reply = handler(request)
+            except Exception as exc:
+                self._reject(key, "handler_error", f"handler raised: {exc}", exc_info=True)
+                query.reply_err(f"{type(exc).__name__}: {exc}")
+                return
+            query.reply(key, encode(reply), encoding=encoding_of(type(reply)))
+
+        queryable = self.session.declare_queryable(key, on_query)
+        self._handles.append(queryable)
+        return queryable
+
+    def request(self, key: str, request: Message, reply_cls: type[R] = CommandReply,  # type: ignore[assignment]
+                *, timeout_s: float = 2.0) -> R:
+        """Send one request and return the first valid reply. Raises RequestError."""
+        replies = self.session.get(key, payload=encode(request), timeout=timeout_s,
+                                   encoding=encoding_of(type(request)))
+        for reply in replies:
+            if reply.ok is None:
+                raise RequestError(f"{key}: error reply: {reply.err.payload.to_string()}")
+            try:
+                return decode(reply.ok.payload.to_bytes(), reply_cls)
+            except DecodeError as exc:
+                raise RequestError(f"{key}: bad reply: {exc}") from exc
+        raise RequestError(f"{key}: no reply within {timeout_s} s (is the service running?)")
+
+    # -- liveliness
+    def declare_alive(self, key: str) -> zenoh.LivelinessToken:
+        token = self.session.liveliness().declare_token(key)
+        self._handles.append(token)
+        return token
+
+    def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> zenoh.Subscriber:
+        """``callback(key, alive)`` for every token matching ``key``, existing ones included."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self._reject(key, "callback_error", "liveliness callback raised", exc_info=True)
+
+        sub = self.session.liveliness().declare_subscriber(key, on_sample, history=True)
+        self._handles.append(sub)
+        return sub
+
+    # -- internals
+    def _decode(self, sample: zenoh.Sample, cls: type[M]) -> Received[M] | None:
+        received_ns = time.time_ns()
+        key = str(sample.key_expr)
+        try:
+            msg = decode(sample.payload.to_bytes(), cls)
+        except DecodeError as exc:
+            self._reject(key, "rejected", str(exc))
+            return None
+        stamp = sample.timestamp
+        sent_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else None
+        self.counters.inc(f"received/{key}")
+        return Received(msg, key, sent_ns, received_ns)
+
+    def _reject(self, key: str, what: str, detail: str, exc_info: bool = False) -> None:
+        self.counters.inc(f"{what}/{key}")
+        ok, suppressed = self._limiter.allow(f"{what}/{key}")
+        if ok:
+            log.warning("%s on %s: %s", what, key, detail, exc_info=exc_info,
+                        extra=fields(key=key, what=what, suppressed=suppressed))

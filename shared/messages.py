@@ -1,0 +1,315 @@
+"""Typed messages of every stream in bunny-teleop.
+
+Each message class names its schema (``SCHEMA``) and version (``VERSION = (major, minor)``);
+the codec (:mod:`bunny.codec`) puts both in every payload. Compatibility rule: a minor version
+only adds optional fields (older readers ignore them); anything else bumps the major version,
+and readers reject a major version they do not know.
+
+Conventions: ``*_ns`` are Unix-epoch nanoseconds; angles are radians (``*_rad``), joint
+velocities rad/s (``*_rad_s``); ``T_a_b`` is the 4x4 homogeneous pose of frame b in frame a
+(metres). "world" is the robot's Z-up world (x forward, y left, z up; origin between the arm
+bases); "avp" is the Vision Pro's visionOS world as received (Y-up). Arrays are numpy arrays
+(see :mod:`bunny.arrays`) and never carry NaN or inf.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from bunny.arrays import ArraySpec
+
+Side = Literal["left", "right"]
+SIDES: tuple[Side, Side] = ("left", "right")
+
+StampNs = Annotated[int, Field(ge=0, lt=2**63)]
+Seq = Annotated[int, Field(ge=0, lt=2**63)]
+#: Sequence number of the upstream message a command was computed from (-1: none).
+SourceSeq = Annotated[int, Field(ge=-1, lt=2**63)]
+Name = Annotated[str, Field(min_length=1, max_length=128)]
+Text = Annotated[str, Field(max_length=4096)]
+
+
+Pose = Annotated[np.ndarray, ArraySpec("float64", (4, 4), homogeneous=True)]
+PoseStack = Annotated[np.ndarray, ArraySpec("float64", (None, 4, 4), homogeneous=True)]
+Vector = Annotated[np.ndarray, ArraySpec("float64", (None,))]
+ArmVector = Annotated[np.ndarray, ArraySpec("float64", (7,))]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(
+        frozen=True,
+        extra="ignore",  # forward compatibility within a major version
+        allow_inf_nan=False,
+        arbitrary_types_allowed=True,
+        protected_namespaces=(),
+    )
+
+
+class Message(_Model):
+    """Base of every top-level message on the bus."""
+
+    SCHEMA: ClassVar[str]
+    VERSION: ClassVar[tuple[int, int]]
+
+
+# --------------------------------------------------------------------------- vision
+class HandPose(_Model):
+    """One tracked hand as pose-bridge publishes it."""
+
+    tracked: bool = Field(description="False before first seen and during tracking loss")
+    T_world_wrist: Pose = Field(
+        description="Operator wrist frame (x out of the palm, z wrist -> middle tip) in the robot world"
+    )
+    T_avp_wrist: Pose = Field(description="Wrist anchor in the visionOS world, as received")
+    T_wrist_joints: PoseStack = Field(
+        description="Joint poses relative to the wrist anchor as the stream delivers them (25 or 27)"
+    )
+
+    @field_validator("T_wrist_joints")
+    @classmethod
+    def _joint_count(cls, T: np.ndarray) -> np.ndarray:
+        if T.shape[0] not in (25, 27):
+            raise ValueError(f"a skeleton has 25 or 27 joints, got {T.shape[0]}")
+        return T
+
+
+class HandTrackingFrame(Message):
+    """Both hands and the head, one per new Vision Pro pose (~90 Hz)."""
+
+    SCHEMA = "bunny.HandTrackingFrame"
+    VERSION = (1, 0)
+
+    seq: Seq
+    capture_stamp_ns: StampNs = Field(description="Best estimate of when the pose was captured")
+    receive_stamp_ns: StampNs = Field(description="When pose-bridge received it")
+    left: HandPose
+    right: HandPose
+    T_world_head: Pose
+    T_avp_head: Pose
+
+
+# --------------------------------------------------------------------------- commands
+class HandJointCommand(Message):
+    """Hand joint targets for one side (hand-retarget -> robot-driver; also the applied command)."""
+
+    SCHEMA = "bunny.HandJointCommand"
+    VERSION = (1, 0)
+
+    side: Side
+    stamp_ns: StampNs
+    source_seq: SourceSeq = -1
+    q_active_rad: Vector = Field(description="Actuated joints, in the hand config's order")
+    q_full_rad: Vector = Field(description="All joints, passive (coupled) ones included")
+
+
+class ArmJointCommand(Message):
+    """xArm7 joint targets for one side (arm-control -> robot-driver; also the applied command)."""
+
+    SCHEMA = "bunny.ArmJointCommand"
+    VERSION = (1, 0)
+
+    side: Side
+    stamp_ns: StampNs
+    source_seq: SourceSeq = -1
+    q_rad: ArmVector
+
+
+class HapticCommand(Message):
+    """PWM duty per vibration motor for one side (haptics-driver's output, for recording)."""
+
+    SCHEMA = "bunny.HapticCommand"
+    VERSION = (1, 0)
+
+    side: Side
+    stamp_ns: StampNs
+    source_seq: SourceSeq = -1
+    pwm: Annotated[np.ndarray, ArraySpec("uint8", (None,))] = Field(
+        description="0-255 per motor, default order thumb, index, middle, ring, pinky"
+    )
+
+
+# --------------------------------------------------------------------------- robot state
+class JointState(Message):
+    """Measured state of one arm and its hand (robot-driver, >= 100 Hz)."""
+
+    SCHEMA = "bunny.JointState"
+    VERSION = (1, 0)
+
+    side: Side
+    stamp_ns: StampNs
+    seq: Seq
+    arm_q_rad: ArmVector
+    arm_dq_rad_s: ArmVector
+    arm_effort_nm: ArmVector
+    hand_q_rad: Vector
+    hand_dq_rad_s: Vector
+    hand_effort: Vector = Field(description="Joint torque (Nm) in simulation, motor current (A) on the real hand")
+
+
+class TactileFrame(Message):
+    """Raw FSR counts of one hand, wire order index 0-5, middle 6-11, ring 12-17, pinky 18-23, thumb 24-29."""
+
+    SCHEMA = "bunny.TactileFrame"
+    VERSION = (1, 0)
+
+    side: Side
+    stamp_ns: StampNs
+    seq: Seq
+    fsr_counts: Annotated[np.ndarray, ArraySpec("uint16", (30,), bounds=(0, 4095))]
+
+
+class CameraFrame(Message):
+    """One encoded camera image (robot-driver's simulated cameras)."""
+
+    SCHEMA = "bunny.CameraFrame"
+    VERSION = (1, 0)
+
+    camera: Name
+    stamp_ns: StampNs
+    seq: Seq
+    encoding: Literal["jpeg", "png"]
+    width_px: int = Field(gt=0, le=16384)
+    height_px: int = Field(gt=0, le=16384)
+    data: bytes = Field(max_length=64 * 2**20)
+
+
+# --------------------------------------------------------------------------- episodes
+class EpisodeRequest(Message):
+    """Recorder control: start, stop (finish the file), discard, or mark success."""
+
+    SCHEMA = "bunny.EpisodeRequest"
+    VERSION = (1, 0)
+
+    action: Literal["start", "stop", "discard", "mark"]
+    task: Text = ""
+    operator: Text = ""
+    success: bool | None = None
+    notes: Text = ""
+
+
+class EpisodeStatus(Message):
+    """Recorder state (published periodically and returned by every EpisodeRequest)."""
+
+    SCHEMA = "bunny.EpisodeStatus"
+    VERSION = (1, 0)
+
+    state: Literal["idle", "recording"]
+    episode_id: Text = ""
+    path: Text = ""
+    task: Text = ""
+    elapsed_s: float = Field(default=0.0, ge=0)
+    messages: int = Field(default=0, ge=0)
+    dropped: int = Field(default=0, ge=0)
+    bytes_written: int = Field(default=0, ge=0)
+    success: bool | None = None
+    detail: Text = ""
+
+
+# --------------------------------------------------------------------------- requests
+class ArmInitRequest(Message):
+    """(Re-)initialise the human-to-robot frame alignment (arm-control)."""
+
+    SCHEMA = "bunny.ArmInitRequest"
+    VERSION = (1, 0)
+
+    mode: Literal["align_separately", "align_center", "align_left", "align_right"]
+    motion_scale: float = Field(default=1.0, gt=0, le=5)
+
+
+class ClutchRequest(Message):
+    """Pause (disengaged) or resume (engaged) following without a jump (arm-control)."""
+
+    SCHEMA = "bunny.ClutchRequest"
+    VERSION = (1, 0)
+
+    engaged: bool
+
+
+class ResetRequest(Message):
+    """Reset the simulation; objects placed from ``seed`` (robot-driver)."""
+
+    SCHEMA = "bunny.ResetRequest"
+    VERSION = (1, 0)
+
+    seed: int | None = Field(default=None, ge=0, lt=2**32)
+
+
+class EmergencyStopRequest(Message):
+    """Stop all motion now (robot-driver); ``release`` clears a previous stop."""
+
+    SCHEMA = "bunny.EmergencyStopRequest"
+    VERSION = (1, 0)
+
+    reason: Text
+    release: bool = False
+
+
+class CalibrateRequest(Message):
+    """Redo the tactile zero-drift calibration (haptics-driver); ``side`` None = both."""
+
+    SCHEMA = "bunny.CalibrateRequest"
+    VERSION = (1, 0)
+
+    side: Side | None = None
+
+
+class CommandReply(Message):
+    """Generic reply to a request that has no richer answer."""
+
+    SCHEMA = "bunny.CommandReply"
+    VERSION = (1, 0)
+
+    ok: bool
+    detail: Text = ""
+
+
+# --------------------------------------------------------------------------- health
+class LoopStats(_Model):
+    """Timing of one fixed-rate loop since the previous stats message."""
+
+    rate_hz: float = Field(gt=0)
+    ticks: int = Field(ge=0)
+    overruns: int = Field(ge=0, description="Ticks whose work ran past the next deadline")
+    period_p50_ms: float = Field(ge=0)
+    period_p99_ms: float = Field(ge=0)
+    period_max_ms: float = Field(ge=0)
+    jitter_p99_ms: float = Field(ge=0, description="p99 of |actual period - nominal period|")
+
+
+class ServiceStats(Message):
+    """Health and counters of one service instance (published ~1 Hz)."""
+
+    SCHEMA = "bunny.ServiceStats"
+    VERSION = (1, 0)
+
+    service: Name
+    instance: Name
+    stamp_ns: StampNs
+    uptime_s: float = Field(ge=0)
+    state: Literal["starting", "running", "degraded", "stopping"]
+    counters: dict[Name, Annotated[int, Field(ge=0)]] = Field(default_factory=dict)
+    gauges: dict[Name, float] = Field(default_factory=dict)
+    loops: dict[Name, LoopStats] = Field(default_factory=dict)
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    HandTrackingFrame,
+    HandJointCommand,
+    ArmJointCommand,
+    HapticCommand,
+    JointState,
+    TactileFrame,
+    CameraFrame,
+    EpisodeRequest,
+    EpisodeStatus,
+    ArmInitRequest,
+    ClutchRequest,
+    ResetRequest,
+    EmergencyStopRequest,
+    CalibrateRequest,
+    CommandReply,
+    ServiceStats,
+)

@@ -1,0 +1,357 @@
+"""The lifecycle every service shares.
+
+A service is a class with a pydantic config model and four hooks::
+
+    class Echo(Service[EchoConfig]):
+        name = "echo"
+        config_model = EchoConfig
+
+        def start(self) -> None:            # declare publishers/subscribers on self.bus
+            ...
+        def run(self, stop) -> None:        # optional main loop; default: wait for stop
+            ...
+        def gauges(self) -> dict[str, float]:   # optional values for ServiceStats
+            ...
+        def close(self) -> None:            # optional: release what start() took
+            ...
+
+:func:`main` turns it into a program: config from YAML, environment and CLI; structured
+logging; the bus; a liveliness token; ServiceStats every ``stats_period_s``; SIGINT/SIGTERM ->
+clean exit (well under 2 s). :class:`ServiceThread` runs the same service in-process (tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import re
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any, ClassVar, Generic, Literal, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from bunny import keys
+from bunny.bus import BACKGROUND, Bus, BusConfig, BusError, Counters
+from bunny.logs import fields, setup_logging
+from bunny.loop import RateLoop
+from bunny.messages import ServiceStats
+
+ENV_PREFIX = "BUNNY_"
+_KEY_CHUNK = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+def default_instance() -> str:
+    """Instance name: the host name, made safe for a key-expression chunk."""
+    return _KEY_CHUNK.sub("-", socket.gethostname()) or "local"
+
+
+class ServiceConfig(BaseModel):
+    """Settings every service has. Services subclass this and add their own."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    bus: BusConfig = Field(default_factory=BusConfig)
+    instance: str = Field(default_factory=default_instance, pattern=r"^[A-Za-z0-9_.-]+$")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Literal["text", "json"] = "text"
+    stats_period_s: float = Field(default=1.0, gt=0)
+
+
+C = TypeVar("C", bound=ServiceConfig)
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be loaded; the message says which source and key."""
+
+
+# --------------------------------------------------------------------------- config loading
+def load_config(
+    model: type[C],
+    *,
+    file: str | Path | None = None,
+    environ: dict[str, str] | None = None,
+    overrides: Sequence[str] = (),
+) -> C:
+    """Build a config: defaults < YAML file < ``BUNNY_*`` environment < ``key.sub=value`` overrides.
+
+    Environment names nest with double underscores: ``BUNNY_BUS__CONNECT='[tcp/10.0.0.2:7447]'``
+    sets ``bus.connect``. Values (environment and overrides) are parsed as YAML scalars/lists.
+    """
+    data: dict[str, Any] = {}
+    if file is not None:
+        try:
+            loaded = yaml.safe_load(Path(file).read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"cannot read config file {file}: {exc}") from exc
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {file} must hold a mapping, not {type(loaded).__name__}")
+        data = loaded
+    env = os.environ if environ is None else environ
+    for name, raw in sorted(env.items()):
+        if name.startswith(ENV_PREFIX) and name != "BUNNY_CONFIG":
+            path = name[len(ENV_PREFIX):].lower().split("__")
+            if path[0] in model.model_fields:
+                _set_path(data, path, _parse_value(raw, name))
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} is not KEY=VALUE")
+        _set_path(data, key.split("."), _parse_value(raw, key))
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"invalid {model.__name__}:\n{exc}") from exc
+
+
+def _parse_value(raw: str, where: str) -> Any:
+    try:
+        return yaml.safe_load(raw) if raw.strip() else raw
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{where}: cannot parse {raw!r}: {exc}") from exc
+
+
+def _set_path(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = node[part] = {}
+        node = child
+    node[path[-1]] = value
+
+
+# --------------------------------------------------------------------------- the service base
+class Service(Generic[C]):
+    """Base of every service: subclasses set ``name`` and ``config_model`` and override hooks."""
+
+    name: ClassVar[str]
+    config_model: ClassVar[type[ServiceConfig]]
+
+    def __init__(self, config: C, bus: Bus) -> None:
+        self.config = config
+        self.bus = bus
+        self.counters: Counters = bus.counters
+        self.log = logging.getLogger(f"bunny.{self.name}")
+        self.loops: dict[str, RateLoop] = {}
+        self.state: Literal["starting", "running", "degraded", "stopping"] = "starting"
+        #: What the program exits with after a clean stop (a service may set it non-zero).
+        self.exit_code = 0
+
+    def start(self) -> None:
+        """Declare publishers, subscribers and queryables. Must not block."""
+
+    def run(self, stop: threading.Event) -> None:
+        """The main loop; returns when ``stop`` is set. Default: nothing but waiting."""
+        stop.wait()
+
+    def gauges(self) -> dict[str, float]:
+        """Current values reported in ServiceStats."""
+        return {}
+
+    def close(self) -> None:
+        """Release what start() took (the bus closes its own handles)."""
+
+
+class _Lifecycle:
+    """Owns one service instance from bus open to bus close."""
+
+    def __init__(self, cls: type[Service[Any]], config: ServiceConfig, stop: threading.Event) -> None:
+        self.cls = cls
+        self.config = config
+        self.stop = stop
+        self.started = threading.Event()
+        self.service: Service[Any] | None = None
+        self.failed = False
+        self._t0 = time.monotonic()
+
+    def run(self) -> None:
+        log = logging.getLogger(f"bunny.{self.cls.name}")
+        bus = self._open_bus(log)
+        if bus is None:
+            return
+        with bus:
+            service = self.cls(self.config, bus)
+            self.service = service
+            stats_pub = bus.publisher(keys.stats(self.cls.name, self.config.instance), ServiceStats,
+                                      qos=BACKGROUND)
+            bus.declare_alive(keys.alive(self.cls.name, self.config.instance))
+            stats_thread = threading.Thread(target=self._publish_stats, args=(service, stats_pub),
+                                            name=f"{self.cls.name}-stats", daemon=True)
+            try:
+                service.start()
+                service.state = "running"
+                stats_thread.start()
+                self.started.set()
+                log.info("running", extra=fields(instance=self.config.instance))
+                service.run(self.stop)
+            finally:
+                self.stop.set()
+                service.state = "stopping"
+                if stats_thread.is_alive():
+                    stats_thread.join(timeout=1.0)
+                self._send_stats(service, stats_pub)
+                try:
+                    service.close()
+                finally:
+                    log.info("stopped", extra=fields(uptime_s=round(time.monotonic() - self._t0, 3)))
+
+    def _open_bus(self, log: logging.Logger) -> Bus | None:
+        """Join the bus, retrying while a router is not up yet; None if stopped first."""
+        backoff_s = 0.2
+        while not self.stop.is_set():
+            try:
+                return Bus.open(self.config.bus, self.cls.name)
+            except BusError as exc:
+                log.warning("bus not reachable, retrying", extra=fields(error=str(exc), retry_s=backoff_s))
+                if self.stop.wait(backoff_s):
+                    break
+                backoff_s = min(backoff_s * 2, 5.0)
+        return None
+
+    def _publish_stats(self, service: Service[Any], pub: Any) -> None:
+        while not self.stop.wait(self.config.stats_period_s):
+            self._send_stats(service, pub)
+
+    def _send_stats(self, service: Service[Any], pub: Any) -> None:
+        try:
+            pub.put(ServiceStats(
+                service=self.cls.name,
+                instance=self.config.instance,
+                stamp_ns=time.time_ns(),
+                uptime_s=time.monotonic() - self._t0,
+                state=service.state,
+                counters=service.counters.snapshot(),
+                gauges=service.gauges(),
+                loops={name: loop.take_stats() for name, loop in service.loops.items()},
+            ))
+        except Exception:  # stats must never take a service down
+            logging.getLogger(f"bunny.{self.cls.name}").exception("cannot publish stats")
+
+
+class ServiceThread:
+    """Runs a service in a thread of this process (for tests and embedding)::
+
+        with ServiceThread(Monitor, config) as svc:
+            svc.service ...
+    """
+
+    def __init__(self, cls: type[Service[Any]], config: ServiceConfig, *, start_timeout_s: float = 10.0) -> None:
+        self._stop = threading.Event()
+        self._life = _Lifecycle(cls, config, self._stop)
+        self._thread = threading.Thread(target=self._run, name=f"service-{cls.name}", daemon=True)
+        self._start_timeout_s = start_timeout_s
+        self.error: BaseException | None = None
+
+    def _run(self) -> None:
+        try:
+            self._life.run()
+        except BaseException as exc:  # surfaced to the test through .error and stop()
+            self.error = exc
+            self._life.started.set()
+
+    @property
+    def service(self) -> Any:
+        return self._life.service
+
+    def __enter__(self) -> ServiceThread:
+        self._thread.start()
+        if not self._life.started.wait(self._start_timeout_s):
+            self.stop()
+            raise TimeoutError(f"{self._life.cls.name} did not start")
+        if self.error is not None:
+            raise self.error
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            raise TimeoutError(f"{self._life.cls.name} did not stop within {timeout_s} s")
+        if self.error is not None:
+            raise self.error
+
+
+# --------------------------------------------------------------------------- command line
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", default=os.environ.get("BUNNY_CONFIG"),
+                        help="YAML config file (default: $BUNNY_CONFIG)")
+    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                        help="override one setting, e.g. --set stats_period_s=0.5 (repeatable)")
+    parser.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
+    parser.add_argument("--connect", metavar="ENDPOINT", action="append",
+                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--listen", metavar="ENDPOINT", action="append", help="Zenoh endpoint to listen on")
+    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    parser.add_argument("--log-format", choices=["text", "json"])
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def config_from_args(model: type[C], args: argparse.Namespace) -> C:
+    overrides = list(args.set)
+    if args.mode:
+        overrides.append(f"bus.mode={args.mode}")
+    if args.connect:
+        overrides.append(f"bus.connect=[{', '.join(args.connect)}]")
+    if args.listen:
+        overrides.append(f"bus.listen=[{', '.join(args.listen)}]")
+    if args.log_level:
+        overrides.append(f"log_level={args.log_level}")
+    if args.log_format:
+        overrides.append(f"log_format={args.log_format}")
+    return load_config(model, file=args.config, overrides=overrides)
+
+
+def main(cls: type[Service[Any]], argv: Sequence[str] | None = None,
+         parser: argparse.ArgumentParser | None = None) -> int:
+    """Run ``cls`` as a program until SIGINT/SIGTERM. Returns the exit code."""
+    parser = parser or argparse.ArgumentParser(prog=f"bunny {cls.name}", description=cls.__doc__)
+    add_common_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(cls.config_model, args)
+    except ConfigError as exc:
+        print(f"bunny {cls.name}: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), end="")
+        return 0
+    setup_logging(config.log_level, config.log_format)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        logging.getLogger(f"bunny.{cls.name}").info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    life = _Lifecycle(cls, config, stop)
+    # The service runs in a worker thread so the main thread stays free to take signals
+    # (a Zenoh call in progress would otherwise delay them).
+    worker = threading.Thread(target=_guarded, args=(life,), name=cls.name)
+    worker.start()
+    while worker.is_alive():
+        worker.join(0.1)
+    if life.failed:
+        return 1
+    return life.service.exit_code if life.service is not None else 0
+
+
+def _guarded(life: _Lifecycle) -> None:
+    try:
+        life.run()
+    except Exception:
+        logging.getLogger(f"bunny.{life.cls.name}").exception("service failed")
+        life.failed = True
+        life.stop.set()

@@ -1,0 +1,206 @@
+"""The codec: every message round-trips; every bad payload raises DecodeError and nothing else."""
+
+from __future__ import annotations
+
+import random
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bunny.codec import REGISTRY, DecodeError, decode, encode
+from bunny.messages import (
+    MESSAGE_TYPES,
+    ArmJointCommand,
+    HandPose,
+    HandTrackingFrame,
+    Message,
+    TactileFrame,
+)
+from strategies import model_strategy
+
+
+def _equal(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    if isinstance(a, Message | HandPose) or hasattr(a, "model_fields"):
+        return type(a) is type(b) and all(_equal(getattr(a, f), getattr(b, f)) for f in type(a).model_fields)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    return a == b and type(a) is type(b)
+
+
+def two_hand_frame(n_joints: int = 27, seq: int = 7) -> HandTrackingFrame:
+    rng = np.random.default_rng(seq)
+
+    def pose() -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = rng.normal(size=3)
+        return T
+
+    def hand(tracked: bool) -> HandPose:
+        joints = np.tile(np.eye(4), (n_joints, 1, 1))
+        joints[:, :3, 3] = rng.normal(scale=0.05, size=(n_joints, 3))
+        return HandPose(tracked=tracked, T_world_wrist=pose(), T_avp_wrist=pose(), T_wrist_joints=joints)
+
+    return HandTrackingFrame(seq=seq, capture_stamp_ns=1_000, receive_stamp_ns=2_000,
+                             left=hand(True), right=hand(False), T_world_head=pose(), T_avp_head=pose())
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_every_message_round_trips(cls: type[Message]) -> None:
+    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(model_strategy(cls))
+    def check(msg: Message) -> None:
+        back = decode(encode(msg), cls)
+        assert _equal(msg, back)
+        assert _equal(decode(encode(msg)), back)  # schema lookup without an expected type
+
+    check()
+
+
+def test_every_message_names_its_schema_and_version_in_the_payload() -> None:
+    for cls in MESSAGE_TYPES:
+        assert REGISTRY[cls.SCHEMA] is cls
+        assert cls.SCHEMA.startswith("bunny.") and len(cls.VERSION) == 2
+    name, major, minor, _ = msgpack.unpackb(encode(two_hand_frame()))
+    assert (name, major, minor) == ("bunny.HandTrackingFrame", *HandTrackingFrame.VERSION)
+
+
+def test_arrays_travel_as_raw_little_endian_bytes_not_lists() -> None:
+    body = msgpack.unpackb(encode(two_hand_frame()))[3]
+    joints = body["left"]["T_wrist_joints"]
+    assert joints["dtype"] == "<f8" and joints["shape"] == [27, 4, 4]
+    assert isinstance(joints["data"], bytes) and len(joints["data"]) == 27 * 16 * 8
+
+
+def test_big_endian_arrays_are_sent_little_endian() -> None:
+    q = np.arange(7, dtype=">f8")
+    back = decode(encode(ArmJointCommand(side="left", stamp_ns=1, q_rad=q)), ArmJointCommand)
+    assert back.q_rad.dtype.str == "<f8" and np.array_equal(back.q_rad, np.arange(7))
+
+
+def test_a_25_joint_skeleton_is_accepted_and_26_is_not() -> None:
+    assert decode(encode(two_hand_frame(25)), HandTrackingFrame).left.T_wrist_joints.shape == (25, 4, 4)
+    with pytest.raises(ValueError, match="25 or 27"):
+        two_hand_frame(26)
+
+
+# ----------------------------------------------------------------------------- bad payloads
+def _mutated_body(mutate) -> bytes:  # type: ignore[no-untyped-def]
+    env = msgpack.unpackb(encode(two_hand_frame()))
+    mutate(env)
+    return msgpack.packb(env, use_bin_type=True)
+
+
+def _nan(env: list) -> None:
+    env[3]["left"]["T_world_wrist"]["data"] = np.full((4, 4), np.nan).tobytes()
+
+
+def _inf(env: list) -> None:
+    T = np.eye(4)
+    T[0, 3] = np.inf
+    env[3]["right"]["T_wrist_joints"]["data"] = np.tile(T, (27, 1, 1)).tobytes()
+
+
+def _set(path: tuple, value: object):  # type: ignore[no-untyped-def]
+    def mutate(env: list) -> None:
+        node = env
+        for p in path[:-1]:
+            node = node[p]
+        node[path[-1]] = value
+    return mutate
+
+
+BAD_PAYLOADS = {
+    "truncated": (encode(two_hand_frame())[:-9], "<envelope>", "not msgpack"),
+    "not msgpack at all": (b"\xc1\xc1", "<envelope>", "not msgpack"),
+    "empty": (b"", "<envelope>", "not msgpack"),
+    "not an envelope": (msgpack.packb({"a": 1}), "<envelope>", "expected [schema"),
+    "unknown schema": (_mutated_body(_set((0,), "bunny.Nope")), "<envelope>", "unknown schema"),
+    "unknown major version": (_mutated_body(_set((1,), 9)), "<envelope>", "major version 9"),
+    "wrong type": (_mutated_body(_set((3, "seq"), "7")), "seq", "integer"),
+    "bool for int": (_mutated_body(_set((3, "seq"), True)), "seq", "integer"),
+    "missing field": (_mutated_body(lambda e: e[3].pop("left")), "left", "required"),
+    "wrong shape": (_mutated_body(_set((3, "T_world_head", "shape"), [2, 8])), "T_world_head", "shape must be (4, 4)"),
+    "wrong dtype": (_mutated_body(_set((3, "T_world_head", "dtype"), "<f4")), "T_world_head", "dtype must be <f8"),
+    "short data": (_mutated_body(_set((3, "T_world_head", "data"), b"\0" * 8)), "T_world_head", "needs 128 bytes"),
+    "array as list": (_mutated_body(_set((3, "T_world_head"), np.eye(4).tolist())), "T_world_head", "array map"),
+    "NaN": (_mutated_body(_nan), "left.T_world_wrist", "non-finite"),
+    "inf": (_mutated_body(_inf), "right.T_wrist_joints", "non-finite"),
+    "not homogeneous": (
+        _mutated_body(_set((3, "T_world_head", "data"), np.ones((4, 4)).tobytes())), "T_world_head", "last row"),
+    "negative stamp": (_mutated_body(_set((3, "receive_stamp_ns"), -1)), "receive_stamp_ns", "greater than or equal"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_PAYLOADS, ids=list(BAD_PAYLOADS))
+def test_bad_payload_raises_decode_error_naming_type_field_and_problem(case: str) -> None:
+    payload, field, problem = BAD_PAYLOADS[case]
+    with pytest.raises(DecodeError) as info:
+        decode(payload, HandTrackingFrame)
+    err = info.value
+    assert err.message_type == "bunny.HandTrackingFrame"
+    assert err.field == field
+    assert problem in err.problem, err.problem
+
+
+def test_a_message_of_another_type_is_rejected() -> None:
+    with pytest.raises(DecodeError, match="got a bunny.HandTrackingFrame"):
+        decode(encode(two_hand_frame()), TactileFrame)
+
+
+def test_fsr_counts_above_12_bits_are_rejected() -> None:
+    msg = TactileFrame(side="left", stamp_ns=1, seq=0, fsr_counts=np.zeros(30, np.uint16))
+    env = msgpack.unpackb(encode(msg))
+    env[3]["fsr_counts"]["data"] = np.full(30, 4096, "<u2").tobytes()
+    with pytest.raises(DecodeError, match="values must lie in"):
+        decode(msgpack.packb(env), TactileFrame)
+
+
+def _mutations(rng: random.Random, seeds: list[bytes]) -> bytes:
+    data = bytearray(rng.choice(seeds))
+    kind = rng.randrange(6)
+    if kind == 0 and data:  # flip bits
+        for _ in range(rng.randint(1, 8)):
+            data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+    elif kind == 1:  # truncate
+        del data[rng.randrange(len(data) + 1):]
+    elif kind == 2:  # insert random bytes
+        pos = rng.randrange(len(data) + 1)
+        data[pos:pos] = rng.randbytes(rng.randint(1, 16))
+    elif kind == 3:  # overwrite a run with msgpack type markers (lengths, maps, arrays)
+        pos = rng.randrange(len(data) or 1)
+        data[pos:pos + 4] = bytes(rng.choice([0xDC, 0xDD, 0xDE, 0xDF, 0xC6, 0xC5, 0xCF, 0xFF]) for _ in range(4))
+    elif kind == 4:  # splice two payloads
+        other = rng.choice(seeds)
+        data = data[: rng.randrange(len(data) + 1)] + other[rng.randrange(len(other) + 1):]
+    else:  # pure random bytes
+        data = bytearray(rng.randbytes(rng.randint(0, 64)))
+    return bytes(data)
+
+
+def test_ten_thousand_random_and_mutated_payloads_raise_only_decode_error() -> None:
+    rng = random.Random(1234)
+    seeds = [encode(model_strategy(cls).example()) for cls in MESSAGE_TYPES for _ in range(3)]
+    seeds.append(encode(two_hand_frame()))
+    accepted = rejected = 0
+    for _ in range(10_000):
+        payload = _mutations(rng, seeds)
+        try:
+            decode(payload)
+            accepted += 1  # some mutations stay valid (e.g. a flipped bit in a float)
+        except DecodeError:
+            rejected += 1
+    assert rejected > 5_000, (accepted, rejected)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=512))
+def test_arbitrary_bytes_raise_only_decode_error(data: bytes) -> None:
+    try:
+        decode(data)
+    except DecodeError:
+        pass
