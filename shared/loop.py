@@ -15,7 +15,6 @@ import threading
 import time
 
 import numpy as np
-
 from bunny.messages import LoopStats
 
 

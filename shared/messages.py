@@ -17,9 +17,8 @@ from __future__ import annotations
 from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
 from bunny.arrays import ArraySpec
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 Side = Literal["left", "right"]
 SIDES: tuple[Side, Side] = ("left", "right")

@@ -37,13 +37,12 @@ from types import FrameType
 from typing import Any, ClassVar, Generic, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-
 from bunny import keys
 from bunny.bus import BACKGROUND, Bus, BusConfig, BusError, Counters
 from bunny.logs import fields, setup_logging
 from bunny.loop import RateLoop
 from bunny.messages import ServiceStats
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 ENV_PREFIX = "BUNNY_"
 _KEY_CHUNK = re.compile(r"[^A-Za-z0-9_.-]")
@@ -86,7 +85,9 @@ def load_config(
     Environment names nest with double underscores: ``BUNNY_BUS__CONNECT='[tcp/10.0.0.2:7447]'``
     sets ``bus.connect``. Values (environment and overrides) are parsed as YAML scalars/lists.
     """
-    data: dict[str, Any] = {}
+    # Layers merge onto the model's own defaults, so a partial override (say bus.listen) keeps
+    # the rest of a service-specific default (a router's bus.mode) intact.
+    data: dict[str, Any] = model().model_dump()
     if file is not None:
         try:
             loaded = yaml.safe_load(Path(file).read_text()) or {}
@@ -94,7 +95,7 @@ def load_config(
             raise ConfigError(f"cannot read config file {file}: {exc}") from exc
         if not isinstance(loaded, dict):
             raise ConfigError(f"config file {file} must hold a mapping, not {type(loaded).__name__}")
-        data = loaded
+        _merge(data, loaded)
     env = os.environ if environ is None else environ
     for name, raw in sorted(env.items()):
         if name.startswith(ENV_PREFIX) and name != "BUNNY_CONFIG":
@@ -110,6 +111,14 @@ def load_config(
         return model.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(f"invalid {model.__name__}:\n{exc}") from exc
+
+
+def _merge(into: dict[str, Any], layer: dict[str, Any]) -> None:
+    for key, value in layer.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
 
 
 def _parse_value(raw: str, where: str) -> Any:
@@ -206,10 +215,13 @@ class _Lifecycle:
 
     def _open_bus(self, log: logging.Logger) -> Bus | None:
         """Join the bus, retrying while a router is not up yet; None if stopped first."""
+        # Short attempts: a blocked zenoh.open cannot see the stop event, and SIGTERM must end
+        # the process within 2 s even while the router is down.
+        attempt = self.config.bus.model_copy(update={"open_timeout_s": min(0.5, self.config.bus.open_timeout_s)})
         backoff_s = 0.2
         while not self.stop.is_set():
             try:
-                return Bus.open(self.config.bus, self.cls.name)
+                return Bus.open(attempt, self.cls.name)
             except BusError as exc:
                 log.warning("bus not reachable, retrying", extra=fields(error=str(exc), retry_s=backoff_s))
                 if self.stop.wait(backoff_s):

@@ -7,9 +7,6 @@ import random
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
 from bunny.codec import REGISTRY, DecodeError, decode, encode
 from bunny.messages import (
     MESSAGE_TYPES,
@@ -19,6 +16,8 @@ from bunny.messages import (
     Message,
     TactileFrame,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from strategies import model_strategy
 
 
@@ -148,7 +147,7 @@ def test_bad_payload_raises_decode_error_naming_type_field_and_problem(case: str
 
 
 def test_a_message_of_another_type_is_rejected() -> None:
-    with pytest.raises(DecodeError, match="got a bunny.HandTrackingFrame"):
+    with pytest.raises(DecodeError, match=r"got a bunny\.HandTrackingFrame"):
         decode(encode(two_hand_frame()), TactileFrame)
 
 

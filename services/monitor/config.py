@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
-
 from bunny.service import ServiceConfig
+from pydantic import Field
 
 
 class MonitorConfig(ServiceConfig):

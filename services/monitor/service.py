@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-import sys
 import threading
 import time
 
 from bunny import keys
-from bunny.bus import Received
 from bunny.messages import ServiceStats
 from bunny.service import Service, main
 from bunny_services.monitor.config import MonitorConfig

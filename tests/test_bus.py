@@ -1,0 +1,199 @@
+"""The typed bus over a real in-process Zenoh router."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from bunny import keys
+from bunny.bus import CONTROL, BusConfig, RequestError
+from bunny.codec import encode
+from bunny.messages import ArmJointCommand, ClutchRequest, CommandReply, TactileFrame
+from bunny.testing import InProcessRouter
+
+
+def _cmd(i: float) -> ArmJointCommand:
+    return ArmJointCommand(side="left", stamp_ns=time.time_ns(), source_seq=int(i), q_rad=np.full(7, i))
+
+
+def _wait(predicate, timeout_s: float = 5.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError("condition not reached")
+        time.sleep(0.005)
+
+
+def test_typed_messages_flow_from_publisher_to_subscriber(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    got = []
+    rx.subscribe(keys.arm_command("left"), ArmJointCommand, got.append)
+    pub = tx.publisher(keys.arm_command("left"), ArmJointCommand, qos=CONTROL)
+    _wait(lambda: pub.has_subscribers)
+    for i in range(10):
+        pub.put(_cmd(i))
+    _wait(lambda: len(got) == 10)
+    assert [r.msg.source_seq for r in got] == list(range(10))
+    assert all(r.sent_ns is not None and r.sent_ns <= r.received_ns + 5_000_000 for r in got)
+    assert rx.counters.get(f"received/{keys.arm_command('left')}") == 10
+    assert tx.counters.get(f"sent/{keys.arm_command('left')}") == 10
+
+
+def test_a_publisher_refuses_the_wrong_message_type(router: InProcessRouter) -> None:
+    pub = router.client().publisher(keys.arm_command("left"), ArmJointCommand)
+    with pytest.raises(TypeError, match="carries ArmJointCommand"):
+        pub.put(TactileFrame(side="left", stamp_ns=1, seq=0, fsr_counts=np.zeros(30, np.uint16)))  # type: ignore[arg-type]
+
+
+def test_malformed_payloads_are_counted_and_dropped_and_the_subscriber_survives(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    key = keys.arm_command("right")
+    got = []
+    rx.subscribe(key, ArmJointCommand, got.append)
+    pub = tx.publisher(key, ArmJointCommand)
+    _wait(lambda: pub.has_subscribers)
+    raw = tx.session.declare_publisher(key)
+    bad = [b"", b"garbage", encode(_cmd(1))[:-3], encode(TactileFrame(side="left", stamp_ns=1, seq=0,
+                                                                      fsr_counts=np.zeros(30, np.uint16)))]
+    for payload in bad:
+        raw.put(payload)
+    pub.put(_cmd(5))
+    _wait(lambda: len(got) == 1)
+    assert got[0].msg.source_seq == 5
+    assert rx.counters.get(f"rejected/{key}") == len(bad)
+
+
+def test_a_raising_callback_is_counted_and_does_not_stop_delivery(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    key = keys.arm_command("left")
+    seen = []
+
+    def flaky(r):  # type: ignore[no-untyped-def]
+        seen.append(r.msg.source_seq)
+        if r.msg.source_seq == 0:
+            raise RuntimeError("bug in a handler")
+
+    rx.subscribe(key, ArmJointCommand, flaky)
+    pub = tx.publisher(key, ArmJointCommand)
+    _wait(lambda: pub.has_subscribers)
+    pub.put(_cmd(0))
+    pub.put(_cmd(1))
+    _wait(lambda: seen == [0, 1])
+    assert rx.counters.get(f"callback_error/{key}") == 1
+
+
+def test_latest_returns_only_the_newest_valid_message_without_blocking(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    key = keys.arm_command("left")
+    latest = rx.latest(key, ArmJointCommand)
+    assert latest.get() is None
+    pub = tx.publisher(key, ArmJointCommand)
+    _wait(lambda: pub.has_subscribers)
+    for i in range(50):
+        pub.put(_cmd(i))
+    _wait(lambda: latest.get() is not None and latest.get().msg.source_seq == 49)  # type: ignore[union-attr]
+    tx.session.put(key, b"not a message")  # a bad newest sample keeps the last good one
+    time.sleep(0.05)
+    got = latest.get()
+    assert got is not None and got.msg.source_seq == 49 and got.age_s < 5
+
+
+def test_request_reply_and_its_failures(router: InProcessRouter) -> None:
+    server, client = router.client("server"), router.client("client")
+    key = keys.rpc("arm-control", "clutch")
+
+    def on_clutch(req: ClutchRequest) -> CommandReply:
+        if not req.engaged:
+            raise ValueError("cannot disengage in this test")
+        return CommandReply(ok=True, detail="engaged")
+
+    server.serve(key, ClutchRequest, on_clutch)
+    time.sleep(0.05)
+    assert client.request(key, ClutchRequest(engaged=True)) == CommandReply(ok=True, detail="engaged")
+    with pytest.raises(RequestError, match="cannot disengage"):
+        client.request(key, ClutchRequest(engaged=False))
+    with pytest.raises(RequestError, match="error reply"):  # the wrong request type
+        client.request(key, CommandReply(ok=True))
+    with pytest.raises(RequestError, match="no reply"):
+        client.request(keys.rpc("nobody", "here"), ClutchRequest(engaged=True), timeout_s=0.2)
+    assert server.counters.get(f"handler_error/{key}") == 1
+    assert server.counters.get(f"rejected/{key}") == 1
+
+
+def test_liveliness_tokens_appear_and_vanish_with_their_session(router: InProcessRouter) -> None:
+    watcher = router.client("watcher")
+    events: list[tuple[str, bool]] = []
+    watcher.watch_alive(keys.ALL_ALIVE, lambda k, alive: events.append((k, alive)))
+    svc = router.client("svc")
+    svc.declare_alive(keys.alive("arm-control", "lab1"))
+    _wait(lambda: ("bunny/@alive/arm-control/lab1", True) in events)
+    svc.close()
+    _wait(lambda: ("bunny/@alive/arm-control/lab1", False) in events)
+
+
+def test_control_and_health_keys_stay_out_of_a_data_subscription(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    seen: list[str] = []
+    rx.session.declare_subscriber(keys.DATA, lambda s: seen.append(str(s.key_expr)))
+    time.sleep(0.05)
+    for key in (keys.stats("x", "y"), keys.rpc("x", "y"), keys.alive("x", "y"), keys.tactile("left")):
+        tx.session.put(key, b"x")
+    _wait(lambda: len(seen) >= 1)
+    time.sleep(0.1)
+    assert seen == [keys.tactile("left")]
+
+
+def test_bus_config_precedence_file_then_overrides_and_scouting_off(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    file = tmp_path / "zenoh.json5"
+    file.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:1"] }, scouting: { multicast: { enabled: true } } }')
+    monkeypatch.setenv("ZENOH_CONFIG", str(file))
+    from_env = BusConfig(mode=None, connect=[]).to_zenoh()
+    assert json.loads(from_env.get_json("mode")) == "peer"
+    assert json.loads(from_env.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    assert json.loads(from_env.get_json("scouting/multicast/enabled")) is False
+    overridden = BusConfig(mode="client", connect=["tcp/127.0.0.1:2"], zenoh_config=str(file)).to_zenoh()
+    assert json.loads(overridden.get_json("mode")) == "client"
+    assert json.loads(overridden.get_json("connect/endpoints")) == ["tcp/127.0.0.1:2"]
+
+
+def test_a_client_reconnects_after_a_router_restart(router: InProcessRouter) -> None:
+    port = router.port
+    tx, rx = router.client("tx"), router.client("rx")
+    key = keys.arm_command("left")
+    got = []
+    rx.subscribe(key, ArmJointCommand, got.append)
+    pub = tx.publisher(key, ArmJointCommand)
+    _wait(lambda: pub.has_subscribers)
+    router._router.close()  # type: ignore[union-attr]
+    with InProcessRouter(port=port):
+        def delivered() -> bool:
+            pub.put(_cmd(len(got)))
+            return len(got) > 0
+        _wait(delivered, timeout_s=15)
+
+
+def test_callbacks_run_on_zenoh_threads_one_at_a_time(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    key = keys.arm_command("left")
+    active = threading.Semaphore(1)
+    overlaps = []
+    n = []
+
+    def slow(r):  # type: ignore[no-untyped-def]
+        if not active.acquire(blocking=False):
+            overlaps.append(r)
+        time.sleep(0.002)
+        active.release()
+        n.append(1)
+
+    rx.subscribe(key, ArmJointCommand, slow)
+    pub = tx.publisher(key, ArmJointCommand)
+    _wait(lambda: pub.has_subscribers)
+    for i in range(20):
+        pub.put(_cmd(i))
+    _wait(lambda: len(n) == 20)
+    assert overlaps == []
+

@@ -1,0 +1,196 @@
+"""The service lifecycle: config layering, fixed-rate loops, stats, in-process and subprocess runs."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+from bunny import keys
+from bunny.bus import Bus, BusConfig
+from bunny.loop import RateLoop
+from bunny.messages import ServiceStats
+from bunny.service import ConfigError, ServiceConfig, ServiceThread, load_config
+from bunny.testing import InProcessRouter, ServiceProcess, free_tcp_port
+from bunny_services.monitor.config import MonitorConfig
+from bunny_services.monitor.health import HealthTable, render_table
+from bunny_services.monitor.service import Monitor
+
+
+# ----------------------------------------------------------------------------- config
+def test_config_layers_defaults_then_file_then_environment_then_overrides(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    file = tmp_path / "monitor.yaml"
+    file.write_text("print_period_s: 5\nbus:\n  connect: [tcp/10.1.1.1:7447]\nexpect: [a, b]\n")
+    env = {"BUNNY_PRINT_PERIOD_S": "3", "BUNNY_BUS__MODE": "peer", "BUNNY_UNRELATED": "x"}
+    cfg = load_config(MonitorConfig, file=file, environ=env, overrides=["print_period_s=0.5", "output=jsonl"])
+    assert cfg.print_period_s == 0.5  # override beats environment beats file
+    assert cfg.bus.mode == "peer"  # environment, nested with __
+    assert cfg.bus.connect == ["tcp/10.1.1.1:7447"]  # file
+    assert cfg.expect == ["a", "b"] and cfg.output == "jsonl"
+    assert cfg.stats_period_s == 1.0  # default
+
+
+@pytest.mark.parametrize("overrides, problem", [
+    (["print_period_s=-1"], "greater than 0"),
+    (["no_such_setting=1"], "Extra inputs"),
+    (["print_period_s"], "not KEY=VALUE"),
+    (["instance=has/slash"], "pattern"),
+])
+def test_bad_config_is_a_clear_config_error(overrides: list[str], problem: str) -> None:
+    with pytest.raises(ConfigError, match=problem):
+        load_config(MonitorConfig, environ={}, overrides=overrides)
+
+
+def test_an_unreadable_config_file_names_the_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ConfigError, match=r"nope\.yaml"):
+        load_config(ServiceConfig, file=tmp_path / "nope.yaml", environ={})
+
+
+# ----------------------------------------------------------------------------- loops
+def test_rate_loop_keeps_its_rate_and_reports_period_statistics() -> None:
+    loop, stop, ticks = RateLoop(200.0), threading.Event(), 0
+    t0 = time.monotonic()
+    while ticks < 100 and loop.wait(stop):
+        ticks += 1
+    elapsed = time.monotonic() - t0
+    stats = loop.take_stats()
+    assert stats.ticks == 100 and stats.overruns == 0
+    assert 0.45 < elapsed < 0.75  # 99 periods of 5 ms, with slack for a loaded CI machine
+    assert 4.0 < stats.period_p50_ms < 6.5
+    assert loop.take_stats().ticks == 0  # a new window
+
+
+def test_rate_loop_counts_overruns_and_skips_ahead_instead_of_bursting() -> None:
+    loop, stop = RateLoop(100.0), threading.Event()
+    loop.wait(stop)
+    time.sleep(0.035)  # work that overran 3 deadlines
+    t0 = time.monotonic()
+    loop.wait(stop)
+    loop.wait(stop)
+    assert time.monotonic() - t0 > 0.003  # the second wait slept: no burst of catch-up ticks
+    assert loop.take_stats().overruns == 1
+
+
+def test_rate_loop_returns_at_once_when_stopped() -> None:
+    loop, stop = RateLoop(0.5), threading.Event()
+    assert loop.wait(stop)
+    threading.Timer(0.05, stop.set).start()
+    t0 = time.monotonic()
+    assert not loop.wait(stop)
+    assert time.monotonic() - t0 < 0.5
+
+
+# ----------------------------------------------------------------------------- health table
+def test_health_table_marks_gone_and_stale_services() -> None:
+    table = HealthTable(stale_after_s=1.0)
+    table.on_alive("bunny/@alive/arm-control/lab1", True)
+    table.on_alive("bunny/@alive/recorder/lab1", True)
+    table.on_stats(ServiceStats(service="arm-control", instance="lab1", stamp_ns=1, uptime_s=5, state="running",
+                                counters={"rejected/bunny/vision/hands": 3}), now_s=10.0)
+    table.on_stats(ServiceStats(service="recorder", instance="lab1", stamp_ns=1, uptime_s=5, state="running"),
+                   now_s=7.0)
+    table.on_alive("bunny/@alive/recorder/lab1", False)
+    rows = {r["service"]: r for r in table.rows(now_s=10.5)}
+    assert rows["arm-control"]["state"] == "running"
+    assert rows["recorder"]["state"] == "gone"
+    assert table.rows(now_s=12.0)[0]["state"] == "stale"
+    assert "rejected/bunny/vision/hands=3" in render_table(table.rows(now_s=10.5))
+
+
+# ----------------------------------------------------------------------------- in-process
+def test_monitor_in_process_sees_a_service_token_and_its_stats(router: InProcessRouter) -> None:
+    cfg = MonitorConfig(bus=router.client_config(), instance="t", print_period_s=60)
+    fake = router.client("fake")
+    with ServiceThread(Monitor, cfg) as svc:
+        fake.declare_alive(keys.alive("hand-retarget", "lab1"))
+        pub = fake.publisher(keys.stats("hand-retarget", "lab1"), ServiceStats)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            pub.put(ServiceStats(service="hand-retarget", instance="lab1", stamp_ns=time.time_ns(),
+                                 uptime_s=1.0, state="degraded"))
+            rows = {r["service"]: r for r in svc.service.table.rows(time.monotonic())}
+            if rows.get("hand-retarget", {}).get("state") == "degraded":
+                break
+            time.sleep(0.02)
+        assert rows["hand-retarget"]["alive"] and rows["hand-retarget"]["state"] == "degraded"
+        assert "monitor" in svc.service.table.alive_services()  # its own token
+
+
+def test_every_service_publishes_stats_periodically_with_its_loops(router: InProcessRouter) -> None:
+    watcher = router.client("watcher")
+    got: list[ServiceStats] = []
+    watcher.subscribe(keys.stats("monitor", "s1"), ServiceStats, lambda r: got.append(r.msg))
+    cfg = MonitorConfig(bus=router.client_config(), instance="s1", stats_period_s=0.05, print_period_s=60)
+    with ServiceThread(Monitor, cfg):
+        deadline = time.monotonic() + 5
+        while len(got) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert len(got) >= 3
+    assert got[0].state == "running" and got[-1].state == "stopping"  # a last report on the way out
+    assert got[-1].uptime_s >= got[0].uptime_s
+
+
+# ----------------------------------------------------------------------------- subprocesses
+def test_monitor_subprocess_reports_services_and_exits_cleanly_on_sigterm(router: InProcessRouter) -> None:
+    fake = router.client("fake")
+    fake.declare_alive(keys.alive("pose-bridge", "lab1"))
+    args = ["monitor", "--connect", router.endpoint, "--set", "output=jsonl", "--set", "print_period_s=0.1"]
+    with ServiceProcess(args) as proc:
+        line = proc.read_stdout_until(lambda ln: '"pose-bridge"' in ln and '"monitor"' in ln)
+        services = {r["service"]: r for r in json.loads(line)["services"]}
+        assert services["pose-bridge"]["alive"]
+        code, seconds = proc.terminate()
+    assert code == 0
+    assert seconds < 2.0
+
+
+def test_monitor_with_expectations_exits_nonzero_when_a_service_is_missing(router: InProcessRouter) -> None:
+    args = ["monitor", "--connect", router.endpoint, "--set", "duration_s=0.5", "--set", "expect=[arm-control]"]
+    with ServiceProcess(args) as proc:
+        assert proc.proc.wait(20) == 1
+        assert "arm-control" in proc.stderr_tail()
+
+
+def test_router_subprocess_routes_between_clients_and_stops_on_sigterm() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with ServiceProcess(["router", "--listen", endpoint, "--set", "stats_period_s=0.1"]) as proc:
+        cfg = BusConfig(connect=[endpoint])
+        with Bus.open(cfg, "a") as a, Bus.open(cfg, "b") as b:
+            got: list[ServiceStats] = []
+            b.subscribe(keys.stats("router", "*"), ServiceStats, lambda r: got.append(r.msg))
+            deadline = time.monotonic() + 10
+            while not any(s.gauges.get("sessions/client", 0) >= 2 for s in got):
+                assert time.monotonic() < deadline, "no stats from the router"
+                time.sleep(0.02)
+            del a
+        code, seconds = proc.terminate()
+    assert code == 0 and seconds < 2.0
+
+
+def test_a_service_started_before_its_router_waits_and_then_joins() -> None:
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    args = ["monitor", "--connect", endpoint, "--set", "output=jsonl", "--set", "print_period_s=0.1"]
+    with ServiceProcess(args) as proc:
+        time.sleep(1.0)
+        assert proc.proc.poll() is None  # still waiting, not crashed
+        with InProcessRouter(port=port):
+            proc.read_stdout_until(lambda ln: '"monitor"' in ln, timeout_s=15)
+            code, seconds = proc.terminate()
+    assert code == 0 and seconds < 2.0
+
+
+def test_print_config_shows_the_resolved_settings() -> None:
+    with ServiceProcess(["monitor", "--connect", "tcp/127.0.0.1:9", "--print-config"]) as proc:
+        out, _ = proc.proc.communicate(timeout=20)
+    assert proc.proc.returncode == 0
+    assert "tcp/127.0.0.1:9" in out and "print_period_s" in out
+
+
+def test_sigterm_while_the_router_is_unreachable_still_exits_within_2_s() -> None:
+    args = ["monitor", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}"]
+    with ServiceProcess(args) as proc:
+        time.sleep(1.5)  # inside its join-retry loop
+        code, seconds = proc.terminate()
+    assert code == 0 and seconds < 2.0
