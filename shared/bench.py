@@ -338,7 +338,7 @@ def run_echo(endpoint: str) -> int:
 
 # --------------------------------------------------------------------------- command line
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="bunny bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="bunny bench", description="Benchmarks of the codec and the bus.")
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("codec", help="encode/decode time of a two-hand frame and a small message")
     c.add_argument("--iterations", type=int, default=20000, help="calls per case (default 20000)")

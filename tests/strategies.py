@@ -97,3 +97,19 @@ def model_strategy(cls: type[BaseModel]) -> st.SearchStrategy[BaseModel]:
     for name, info in cls.model_fields.items():
         kwargs[name] = _scalar(info.annotation, list(info.metadata), name)
     return st.fixed_dictionaries(kwargs).map(lambda kw: cls(**kw))
+
+
+def examples(strategy: st.SearchStrategy[Any], n: int) -> list[Any]:
+    """``n`` deterministic draws of a strategy (same values every run, unlike ``.example()``)."""
+    from hypothesis import HealthCheck, Phase, given, settings
+
+    out: list[Any] = []
+
+    @settings(max_examples=n, derandomize=True, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck), deadline=None)
+    @given(strategy)
+    def collect(value: Any) -> None:
+        out.append(value)
+
+    collect()
+    return out[:n]

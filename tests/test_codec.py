@@ -18,13 +18,14 @@ from bunny.messages import (
 )
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from strategies import model_strategy
+from pydantic import BaseModel
+from strategies import examples, model_strategy
 
 
 def _equal(a: object, b: object) -> bool:
     if isinstance(a, np.ndarray):
         return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
-    if isinstance(a, Message | HandPose) or hasattr(a, "model_fields"):
+    if isinstance(a, BaseModel):
         return type(a) is type(b) and all(_equal(getattr(a, f), getattr(b, f)) for f in type(a).model_fields)
     if isinstance(a, dict):
         return isinstance(b, dict) and a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
@@ -183,7 +184,7 @@ def _mutations(rng: random.Random, seeds: list[bytes]) -> bytes:
 
 def test_ten_thousand_random_and_mutated_payloads_raise_only_decode_error() -> None:
     rng = random.Random(1234)
-    seeds = [encode(model_strategy(cls).example()) for cls in MESSAGE_TYPES for _ in range(3)]
+    seeds = [encode(msg) for cls in MESSAGE_TYPES for msg in examples(model_strategy(cls), 3)]
     seeds.append(encode(two_hand_frame()))
     accepted = rejected = 0
     for _ in range(10_000):

@@ -1,0 +1,10 @@
+"""Codec benchmark: ``python benchmarks/bench_codec.py [--iterations N] [--json]``."""
+
+from __future__ import annotations
+
+import sys
+
+from bunny.bench import cli
+
+if __name__ == "__main__":
+    sys.exit(cli(["codec", *sys.argv[1:]]))

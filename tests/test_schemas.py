@@ -1,0 +1,62 @@
+"""schemas/ is generated from the models and must not drift; messages validate against it."""
+
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import jsonschema
+import msgpack
+import pytest
+from bunny.codec import encode
+from bunny.keys import DATA, KEY_TABLE
+from bunny.messages import MESSAGE_TYPES, Message
+from bunny.schemagen import DEFAULT_DIR, drift
+from strategies import examples, model_strategy
+
+
+def test_schemas_folder_matches_the_models() -> None:
+    assert drift() == [], "run `bunny schemas` and commit schemas/"
+
+
+def _as_json(value: object) -> object:
+    """The msgpack body as JSON would carry it: bytes become base64 strings."""
+    if isinstance(value, bytes):
+        return base64.b64encode(value).decode()
+    if isinstance(value, dict):
+        return {k: _as_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_as_json(v) for v in value]
+    return value
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_encoded_messages_validate_against_their_checked_in_schema(cls: type[Message]) -> None:
+    schema = json.loads((DEFAULT_DIR / f"{cls.SCHEMA}.json").read_text())
+    validator = jsonschema.Draft202012Validator(schema)
+    for msg in examples(model_strategy(cls), 10):
+        validator.validate(_as_json(msgpack.unpackb(encode(msg))[3]))
+
+
+def test_a_wrong_shape_or_dtype_fails_schema_validation_too() -> None:
+    from bunny.messages import ArmJointCommand
+
+    schema = json.loads((DEFAULT_DIR / "bunny.ArmJointCommand.json").read_text())
+    body = msgpack.unpackb(encode(examples(model_strategy(ArmJointCommand), 1)[0]))[3]
+    body["q_rad"]["shape"] = [6]
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(_as_json(body), schema)
+    body["q_rad"]["shape"], body["q_rad"]["dtype"] = [7], "<f4"
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(_as_json(body), schema)
+
+
+def test_every_key_of_the_table_is_documented_and_control_keys_are_hidden_from_data() -> None:
+    readme = (DEFAULT_DIR / "README.md").read_text()
+    for spec in KEY_TABLE:
+        assert f"`{spec.key}`" in readme
+        hidden = spec.kind in ("rpc", "stats")
+        assert ("/@" in spec.key) == hidden, spec.key
+    assert DATA == "bunny/**"
+    assert Path(DEFAULT_DIR / "README.md").exists()
