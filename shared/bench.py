@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import IO, Any
 
 import numpy as np
+
 from bunny.bus import CONTROL, Bus, BusConfig, Received
 from bunny.codec import decode, encode
 from bunny.messages import ArmJointCommand, HandPose, HandTrackingFrame, Message
@@ -260,18 +261,25 @@ def ping_loop(pub: Any, waiter: _PongWaiter, frame: HandTrackingFrame, count: in
     return rtts_ms, lost
 
 
-def run_bus(count: int, rate_hz: float, startup_timeout_s: float) -> dict[str, Any]:
+def run_bus(count: int, rate_hz: float, startup_timeout_s: float,
+            endpoint: str | None = None) -> dict[str, Any]:
+    """Round trips through an in-process router, or through the router at ``endpoint``."""
     frame = two_hand_frame()
     router = InProcessRouter()
     with tempfile.TemporaryFile() as echo_err:
         proc: subprocess.Popen[bytes] | None = None
+        bus: Bus | None = None
         try:
-            router.start()
-            bus = router.client("bench")
+            if endpoint is None:
+                router.start()
+                endpoint = router.endpoint
+                bus = router.client("bench")
+            else:
+                bus = Bus.open(BusConfig(connect=[endpoint]), "bench")
             waiter = _PongWaiter()
             bus.subscribe(PONG_KEY, HandTrackingFrame, waiter.on_pong)
             pub = bus.publisher(PING_KEY, HandTrackingFrame, qos=CONTROL)
-            proc = _spawn_echo(router.endpoint, echo_err)
+            proc = _spawn_echo(endpoint, echo_err)
             try:
                 warmup = _wait_for_echo(pub, waiter, frame, proc, startup_timeout_s)
             except (RuntimeError, TimeoutError) as exc:
@@ -282,6 +290,8 @@ def run_bus(count: int, rate_hz: float, startup_timeout_s: float) -> dict[str, A
             rtts_ms, lost = ping_loop(pub, waiter, frame, count, rate_hz)
         finally:
             echo_code = _stop_echo(proc) if proc is not None else None
+            if bus is not None:
+                bus.close()
             router.stop()
     return {
         "benchmark": "bus",

@@ -23,10 +23,11 @@ from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
 from bunny.codec import DecodeError, decode, encode
 from bunny.logs import RateLimiter, fields
 from bunny.messages import CommandReply, Message
-from pydantic import BaseModel, ConfigDict, Field
 
 M = TypeVar("M", bound=Message)
 R = TypeVar("R", bound=Message)

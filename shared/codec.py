@@ -13,9 +13,10 @@ from __future__ import annotations
 from typing import Any, TypeVar
 
 import msgpack
+from pydantic import ValidationError
+
 from bunny.arrays import WIRE_CONTEXT
 from bunny.messages import MESSAGE_TYPES, Message
-from pydantic import ValidationError
 
 M = TypeVar("M", bound=Message)
 

@@ -15,6 +15,7 @@ import threading
 import time
 
 import numpy as np
+
 from bunny.messages import LoopStats
 
 

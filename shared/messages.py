@@ -17,8 +17,9 @@ from __future__ import annotations
 from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from bunny.arrays import ArraySpec
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from bunny.arrays import ArraySpec
 
 Side = Literal["left", "right"]
 SIDES: tuple[Side, Side] = ("left", "right")

@@ -13,7 +13,10 @@ from pathlib import Path
 from bunny.keys import KEY_TABLE
 from bunny.messages import MESSAGE_TYPES, Message
 
-DEFAULT_DIR = Path(__file__).resolve().parent.parent / "schemas"
+#: schemas/ of the source tree this module lives in (a checkout or an editable install),
+#: else ./schemas (run from the repository root).
+_SOURCE_SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
+DEFAULT_DIR = _SOURCE_SCHEMAS if (_SOURCE_SCHEMAS / "README.md").exists() else Path("schemas")
 
 
 def json_schema(cls: type[Message]) -> dict:

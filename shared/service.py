@@ -37,12 +37,13 @@ from types import FrameType
 from typing import Any, ClassVar, Generic, Literal, TypeVar
 
 import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
 from bunny import keys
 from bunny.bus import BACKGROUND, Bus, BusConfig, BusError, Counters
 from bunny.logs import fields, setup_logging
 from bunny.loop import RateLoop
 from bunny.messages import ServiceStats
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 ENV_PREFIX = "BUNNY_"
 _KEY_CHUNK = re.compile(r"[^A-Za-z0-9_.-]")

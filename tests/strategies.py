@@ -8,10 +8,11 @@ from typing import Any, Literal, Union, get_args, get_origin
 
 import annotated_types as at
 import numpy as np
-from bunny.arrays import ArraySpec
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from pydantic import BaseModel
+
+from bunny.arrays import ArraySpec
 
 # A skeleton has 25 or 27 joints; other free axes take small lengths.
 _FREE_AXIS = {"T_wrist_joints": st.sampled_from([25, 27])}

@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pinocchio
 import pytest
+
 from bunny.bench import cli as bench_cli
 from bunny.bench import percentile, two_hand_frame
 from bunny.codec import decode, encode

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+
 from bunny import keys
 from bunny.bus import CONTROL, BusConfig, RequestError
 from bunny.codec import encode
@@ -197,3 +198,13 @@ def test_callbacks_run_on_zenoh_threads_one_at_a_time(router: InProcessRouter) -
     _wait(lambda: len(n) == 20)
     assert overlaps == []
 
+
+
+def test_the_shipped_zenoh_configs_load_and_keep_multicast_off() -> None:
+    from pathlib import Path
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+    for name, mode in (("router.json5", "router"), ("client.json5", "client")):
+        cfg = BusConfig(mode=None, connect=[], zenoh_config=str(deploy / name)).to_zenoh()
+        assert json.loads(cfg.get_json("mode")) == mode
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False

@@ -7,6 +7,11 @@ import random
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pydantic import BaseModel
+from strategies import examples, model_strategy
+
 from bunny.codec import REGISTRY, DecodeError, decode, encode
 from bunny.messages import (
     MESSAGE_TYPES,
@@ -16,10 +21,6 @@ from bunny.messages import (
     Message,
     TactileFrame,
 )
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-from pydantic import BaseModel
-from strategies import examples, model_strategy
 
 
 def _equal(a: object, b: object) -> bool:

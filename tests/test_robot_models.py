@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
+
 from bunny.robots import (
     ARM_JOINT_NAMES,
     ARM_LINK_NAMES,

@@ -9,15 +9,18 @@ from pathlib import Path
 import jsonschema
 import msgpack
 import pytest
+from strategies import examples, model_strategy
+
 from bunny.codec import encode
 from bunny.keys import DATA, KEY_TABLE
 from bunny.messages import MESSAGE_TYPES, Message
-from bunny.schemagen import DEFAULT_DIR, drift
-from strategies import examples, model_strategy
+from bunny.schemagen import drift
+
+DEFAULT_DIR = Path(__file__).resolve().parents[1] / "schemas"  # this checkout's, not site-packages'
 
 
 def test_schemas_folder_matches_the_models() -> None:
-    assert drift() == [], "run `bunny schemas` and commit schemas/"
+    assert drift(DEFAULT_DIR) == [], "run `bunny schemas` and commit schemas/"
 
 
 def _as_json(value: object) -> object:

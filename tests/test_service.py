@@ -7,6 +7,7 @@ import threading
 import time
 
 import pytest
+
 from bunny import keys
 from bunny.bus import Bus, BusConfig
 from bunny.loop import RateLoop

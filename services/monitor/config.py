@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from bunny.service import ServiceConfig
 from pydantic import Field
+
+from bunny.service import ServiceConfig
 
 
 class MonitorConfig(ServiceConfig):

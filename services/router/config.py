@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from pydantic import Field
+
 from bunny.bus import BusConfig
 from bunny.service import ServiceConfig
-from pydantic import Field
 
 
 def _router_bus() -> BusConfig:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import zenoh
+
 from bunny.service import Service, main
 from bunny_services.router.config import RouterConfig
 
