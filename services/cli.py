@@ -1,65 +1,64 @@
-"""The umbrella command: ``bunny <command> [options]``."""
+"""The umbrella command: ``bunny <command> [options]``.
+
+Each service module exposes ``cli(argv) -> int``; a service whose package is not installed
+(not built yet) is simply absent from the list.
+"""
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
-USAGE = """usage: bunny <command> [options]
+#: command -> (module with a ``cli(argv) -> int``, one-line description)
+SERVICES = {
+    "router": ("bunny_services.router.service", "Zenoh router for the bunny bus (the zenoh wheel ships no zenohd)"),
+    "monitor": ("bunny_services.monitor.service", "which services are alive, their state, counters and loop timing"),
+    "pose-bridge": ("bunny_services.pose_bridge.service", "Vision Pro hand tracking (gRPC) -> hand frames on the bus"),
+    "visionpro-sim": ("bunny_services.pose_bridge.simulator", "a simulated Vision Pro: the app's gRPC stream from scripted hands"),
+    "hand-retarget": ("bunny_services.hand_retarget.service", "finger keypoints -> Ability hand joint commands"),
+    "arm-control": ("bunny_services.arm_control.service", "wrist poses -> xArm7 joint commands (IK, collision, singularity)"),
+    "robot-driver": ("bunny_services.robot_driver.service", "applies commands to the arms and hands (MuJoCo or hardware)"),
+    "haptics-driver": ("bunny_services.haptics_driver.service", "touch readings -> vibration PWM over serial to the glove"),
+    "recorder": ("bunny_services.recorder.service", "every stream -> MCAP episodes that open in Foxglove"),
+}
+TOOLS = {
+    "demo": ("bunny_services.demo", "start the router and every service that exists, exercise the bus, print a summary"),
+    "bench": ("bunny.bench", "benchmarks: 'bunny bench codec' and 'bunny bench bus'"),
+    "schemas": ("bunny.schemagen", "regenerate schemas/ (JSON Schemas and the key table) or --check them"),
+    "models": ("bunny.robots.export", "export the generated robot models (MJCF, URDF), or list them"),
+}
 
-services (each also runs alone; see --help of each):
-  router     Zenoh router for the bunny bus (the zenoh wheel ships no zenohd)
-  monitor    which services are alive, their state, counters and loop timing
 
-tools:
-  demo       start the router and every service that exists, exercise the bus, print a summary
-  bench      benchmarks: 'bunny bench codec' and 'bunny bench bus'
-  schemas    regenerate schemas/ (JSON Schemas and the key table) or --check them
-  models     export the generated robot models (MJCF, URDF) to a folder
-"""
+def _available(table: dict[str, tuple[str, str]]) -> dict[str, tuple[str, str]]:
+    def found(module: str) -> bool:
+        try:
+            return importlib.util.find_spec(module) is not None
+        except ModuleNotFoundError:  # its parent package is not there either
+            return False
+
+    return {name: entry for name, entry in table.items() if found(entry[0])}
 
 
-def _commands() -> dict[str, Callable[[list[str]], int]]:
-    # Imported lazily: each command pulls in only what it needs.
-    def router(argv: list[str]) -> int:
-        from bunny_services.router.service import cli
-        return cli(argv)
+def usage() -> str:
+    def block(table: dict[str, tuple[str, str]]) -> str:
+        return "\n".join(f"  {name:<15} {text}" for name, (_, text) in table.items())
 
-    def monitor(argv: list[str]) -> int:
-        from bunny_services.monitor.service import cli
-        return cli(argv)
-
-    def demo(argv: list[str]) -> int:
-        from bunny_services.demo import cli
-        return cli(argv)
-
-    def bench(argv: list[str]) -> int:
-        from bunny.bench import cli
-        return cli(argv)
-
-    def schemas(argv: list[str]) -> int:
-        from bunny.schemagen import cli
-        return cli(argv)
-
-    def models(argv: list[str]) -> int:
-        from bunny.robots.export import cli
-        return cli(argv)
-
-    return {"router": router, "monitor": monitor, "demo": demo, "bench": bench,
-            "schemas": schemas, "models": models}
+    return ("usage: bunny <command> [options]   (bunny <command> --help for its options)\n\n"
+            f"services:\n{block(_available(SERVICES))}\n\ntools:\n{block(_available(TOOLS))}\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
-    commands = _commands()
     if not args or args[0] in ("-h", "--help", "help"):
-        print(USAGE, end="")
+        print(usage(), end="")
         return 0
-    command = commands.get(args[0])
-    if command is None:
-        print(f"bunny: unknown command {args[0]!r}\n\n{USAGE}", file=sys.stderr, end="")
+    entry = _available(SERVICES).get(args[0]) or _available(TOOLS).get(args[0])
+    if entry is None:
+        print(f"bunny: unknown command {args[0]!r}\n\n{usage()}", file=sys.stderr, end="")
         return 2
-    return command(args[1:])
+    return int(importlib.import_module(entry[0]).cli(args[1:]))
 
 
 if __name__ == "__main__":
