@@ -24,20 +24,13 @@ from .description import (
     bimanual,
     robot,
 )
+from .xmltext import attrs as _attrs
+from .xmltext import num as _f
+from .xmltext import vec as _v
 
 ARM_GRAVCOMP = True  # arm links get gravcomp="1": the real xArm compensates gravity itself
 
 
-def _f(x: float) -> str:
-    return repr(float(x))
-
-
-def _v(xs: Sequence[float]) -> str:
-    return " ".join(_f(x) for x in xs)
-
-
-def _attrs(**kw: str) -> str:
-    return " ".join(f"{k}={quoteattr(v)}" for k, v in kw.items())
 
 
 def _geom_xml(g: Geom, rgba: Sequence[float], name: str | None = None, robot: bool = True) -> str:

@@ -12,25 +12,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Literal
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
 from .description import Ball, Box, Capsule, Geom, Pose, Robot, Side, robot, rpy_from_quat
-
-
-def _f(x: float) -> str:
-    return repr(float(x))
-
-
-def _v(xs: Sequence[float]) -> str:
-    return " ".join(_f(x) for x in xs)
-
-
-def _attrs(**kw: str) -> str:
-    return " ".join(f"{k}={quoteattr(v)}" for k, v in kw.items())
+from .xmltext import attrs as _attrs
+from .xmltext import num as _f
+from .xmltext import vec as _v
 
 
 def _origin(p: Pose) -> str:
