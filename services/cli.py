@@ -1,7 +1,7 @@
 """The umbrella command: ``bunny <command> [options]``.
 
-Each service module exposes ``cli(argv) -> int``; a service whose package is not installed
-(not built yet) is simply absent from the list.
+Each entry names ``module`` (which exposes ``cli(argv) -> int``) or ``module:function``; a
+command whose package is not installed (not built yet) is simply absent from the list.
 """
 
 from __future__ import annotations
@@ -28,13 +28,17 @@ TOOLS = {
     "bench": ("bunny.bench", "benchmarks: 'bunny bench codec' and 'bunny bench bus'"),
     "schemas": ("bunny.schemagen", "regenerate schemas/ (JSON Schemas and the key table) or --check them"),
     "models": ("bunny.robots.export", "export the generated robot models (MJCF, URDF), or list them"),
+    "record": ("bunny_services.recorder.tools:record_cli", "start/stop/discard/mark episodes, with a live status line"),
+    "recover": ("bunny_services.recorder.tools:recover_cli", "rewrite a valid MCAP from a file cut short (kill -9)"),
+    "export": ("bunny_services.recorder.tools:export_cli", "episodes -> a training dataset (zarr, 10 Hz by default)"),
+    "report": ("bunny_services.recorder.tools:report_cli", "per-episode and per-task teleoperation metrics (Table 3)"),
 }
 
 
 def _available(table: dict[str, tuple[str, str]]) -> dict[str, tuple[str, str]]:
-    def found(module: str) -> bool:
+    def found(target: str) -> bool:
         try:
-            return importlib.util.find_spec(module) is not None
+            return importlib.util.find_spec(target.partition(":")[0]) is not None
         except ModuleNotFoundError:  # its parent package is not there either
             return False
 
@@ -58,7 +62,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if entry is None:
         print(f"bunny: unknown command {args[0]!r}\n\n{usage()}", file=sys.stderr, end="")
         return 2
-    return int(importlib.import_module(entry[0]).cli(args[1:]))
+    module, _, function = entry[0].partition(":")
+    return int(getattr(importlib.import_module(module), function or "cli")(args[1:]))
 
 
 if __name__ == "__main__":

@@ -130,6 +130,7 @@ class Received(Generic[M]):
     key: str
     sent_ns: int | None
     received_ns: int
+    payload: bytes = b""  # the bytes as received (lossless recording keeps fields a newer minor adds)
 
     @property
     def age_s(self) -> float:
@@ -237,8 +238,12 @@ class Bus:
         self._handles.append(zpub)
         return Publisher(zpub, cls, key, self.counters)
 
-    def subscribe(self, key: str, cls: type[M], callback: Callable[[Received[M]], None]) -> zenoh.Subscriber:
-        """Calls ``callback`` on a Zenoh thread for every valid message (never concurrently)."""
+    def subscribe(self, key: str, cls: type[M] | None,
+                  callback: Callable[[Received[M]], None]) -> zenoh.Subscriber:
+        """Calls ``callback`` on a Zenoh thread for every valid message (never concurrently).
+
+        ``cls=None`` accepts a message of any known schema (a recorder, a monitor).
+        """
 
         def on_sample(sample: zenoh.Sample) -> None:
             received = self._decode(sample, cls)
@@ -316,18 +321,19 @@ class Bus:
         return sub
 
     # -- internals
-    def _decode(self, sample: zenoh.Sample, cls: type[M]) -> Received[M] | None:
+    def _decode(self, sample: zenoh.Sample, cls: type[M] | None) -> Received[M] | None:
         received_ns = time.time_ns()
         key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
         try:
-            msg = decode(sample.payload.to_bytes(), cls)
+            msg = decode(payload, cls)
         except DecodeError as exc:
             self._reject(key, "rejected", str(exc))
             return None
         stamp = sample.timestamp
         sent_ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else None
         self.counters.inc(f"received/{key}")
-        return Received(msg, key, sent_ns, received_ns)
+        return Received(msg, key, sent_ns, received_ns, payload)
 
     def _reject(self, key: str, what: str, detail: str, exc_info: bool = False) -> None:
         self.counters.inc(f"{what}/{key}")

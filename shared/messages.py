@@ -181,13 +181,15 @@ class EpisodeRequest(Message):
     """Recorder control: start, stop (finish the file), discard, or mark success."""
 
     SCHEMA = "bunny.EpisodeRequest"
-    VERSION = (1, 0)
+    VERSION = (1, 1)  # 1.1: init_mode
 
     action: Literal["start", "stop", "discard", "mark"]
     task: Text = ""
     operator: Text = ""
     success: bool | None = None
     notes: Text = ""
+    init_mode: Literal["align_separately", "align_center", "align_left", "align_right"] | None = Field(
+        default=None, description="Arm-control init mode of this episode, stored in its metadata")
 
 
 class EpisodeStatus(Message):

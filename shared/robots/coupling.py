@@ -8,10 +8,14 @@ Two angle conventions:
   yaw 0.766 rad and ``q2_joint = 1.05851325 q1``). ``q2_joint = q2_abs - 0.72349796``, so the
   linear law is exactly the model's mimic/equality ``q2_joint = 1.05851325 q1``.
 
-All functions accept floats or numpy arrays (vectorised) and return numpy values.
+All functions accept floats or numpy arrays (vectorised) and return numpy values, except
+:func:`pip_exact_scalar` (floats in, floats out) for per-evaluation hot paths.
 """
 
 from __future__ import annotations
+
+import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -27,7 +31,7 @@ _T_OFFSET_RAD = 0.084474
 _L1_MM = 38.6104
 _L2_MM = 36.875
 _L3_MM = 9.1241
-_P3_MM = np.array([9.47966, -0.62133])
+_P3X_MM, _P3Y_MM = 9.47966, -0.62133
 
 __all__ = [
     "PIP_LINEAR_MULTIPLIER",
@@ -37,6 +41,7 @@ __all__ = [
     "pip_exact",
     "pip_exact_derivative",
     "pip_exact_joint",
+    "pip_exact_scalar",
     "pip_linear",
     "pip_linear_derivative",
     "pip_linear_joint",
@@ -55,33 +60,45 @@ def pip_linear_derivative(q1: ArrayLike) -> NDArray[np.float64]:
     return np.full_like(np.asarray(q1, dtype=float), PIP_LINEAR_MULTIPLIER)
 
 
-def _linkage(q1: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(q2_abs, d q2_abs / d q1) of PSYONIC's four-bar linkage."""
-    t = np.asarray(q1, dtype=float) + _T_OFFSET_RAD
-    ct, st = np.cos(t), np.sin(t)
-    p1 = np.stack([_L1_MM * ct, _L1_MM * st], axis=-1)
-    dp1 = np.stack([-_L1_MM * st, _L1_MM * ct], axis=-1)  # d p1 / dt
-    v = p1 - _P3_MM
-    d = np.linalg.norm(v, axis=-1)
-    e = v / d[..., None]
-    n = np.stack([-e[..., 1], e[..., 0]], axis=-1)  # e rotated +90 deg
-    dd = np.sum(e * dp1, axis=-1)
-    de = (dp1 - e * dd[..., None]) / d[..., None]
-    dn = np.stack([-de[..., 1], de[..., 0]], axis=-1)
+def _linkage_xy(q1: Any, xp: Any) -> tuple[Any, Any]:
+    """(q2_abs, d q2_abs / d q1) of PSYONIC's four-bar linkage, written component-wise so the
+    same formula runs on floats (``xp = math``, the optimiser's hot path: ~100x faster than
+    numpy on a scalar) and on arrays (``xp = numpy``)."""
+    t = q1 + _T_OFFSET_RAD
+    p1x, p1y = _L1_MM * xp.cos(t), _L1_MM * xp.sin(t)
+    dp1x, dp1y = -p1y, p1x  # d p1 / dt
+    vx, vy = p1x - _P3X_MM, p1y - _P3Y_MM
+    d = xp.hypot(vx, vy)
+    ex, ey = vx / d, vy / d
+    nx, ny = -ey, ex  # e rotated +90 deg
+    dd = ex * dp1x + ey * dp1y
+    dex, dey = (dp1x - ex * dd) / d, (dp1y - ey * dd) / d
+    dnx, dny = -dey, dex
     k = _L2_MM**2 - _L3_MM**2
     a = k / (2 * d) + d / 2  # distance from p3 to the chord's foot along e
-    da = (-k / (2 * d**2) + 0.5) * dd
-    h = np.sqrt(_L2_MM**2 - a**2)
+    da = (-k / (2 * d * d) + 0.5) * dd
+    h = xp.sqrt(_L2_MM**2 - a * a)
     dh = -a * da / h
     # the "second" intersection of circle(p3, L2) and circle(p1, L3): the +n side
-    p2 = _P3_MM + a[..., None] * e + h[..., None] * n
-    dp2 = da[..., None] * e + a[..., None] * de + dh[..., None] * n + h[..., None] * dn
-    w = p2 - p1
-    dw = dp2 - dp1
-    q2 = np.arctan2(w[..., 1], w[..., 0]) - t
-    q2 = (q2 + np.pi) % (2 * np.pi) - np.pi
-    dq2 = (w[..., 0] * dw[..., 1] - w[..., 1] * dw[..., 0]) / np.sum(w * w, axis=-1) - 1.0
+    p2x, p2y = _P3X_MM + a * ex + h * nx, _P3Y_MM + a * ey + h * ny
+    dp2x = da * ex + a * dex + dh * nx + h * dnx
+    dp2y = da * ey + a * dey + dh * ny + h * dny
+    wx, wy = p2x - p1x, p2y - p1y
+    dwx, dwy = dp2x - dp1x, dp2y - dp1y
+    q2 = xp.atan2(wy, wx) - t
+    q2 = (q2 + math.pi) % (2 * math.pi) - math.pi
+    dq2 = (wx * dwy - wy * dwx) / (wx * wx + wy * wy) - 1.0
     return q2, dq2
+
+
+def _linkage(q1: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    q2, dq2 = _linkage_xy(np.asarray(q1, dtype=float), np)
+    return np.asarray(q2), np.asarray(dq2)
+
+
+def pip_exact_scalar(q1: float) -> tuple[float, float]:
+    """(q2_abs, d q2_abs / d q1) for one float: the same law as :func:`pip_exact`, no numpy."""
+    return _linkage_xy(float(q1), math)
 
 
 def pip_exact(q1: ArrayLike) -> NDArray[np.float64]:

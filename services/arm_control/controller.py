@@ -1,0 +1,255 @@
+"""One arm per tick: bounds, the solver, then a safety filter that every commanded q passes.
+
+    ctl = ArmController.build("left", config)              # cached models and solvers
+    step = ctl.step(q_prev, T_world_target, dt_s=1/90, other=other_arm_q_or_None, startup=True)
+    step.q_rad       # within limits, |Δq| ≤ v_max·dt, sphere distances ≥ margin, σ_min ≥ floor
+
+The optimiser works on a coarse sphere set (a few enclosing spheres per link) for speed; the
+filter checks the fine set (every sphere of ``spheres.yaml``, fingers at the open pose) and
+backs off along ``q_prev → q_solver`` until every check passes. ``q_prev`` itself passes by
+induction; where it does not (a start in violation) a move is accepted only if it makes no
+violated quantity worse.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bunny.robots import Side
+
+from .config import ArmControlConfig, SolverConfig, Terms
+from .kinematics import (
+    FIXED_HEIGHT_LINKS,
+    ArmKinematics,
+    ArmModel,
+    coarse_model,
+    load_arm_model,
+    prune_structural_pairs,
+    sigma_min,
+)
+from .objective import FLOOR_Z, OBSTACLE_BOXES, ProblemSpec, build_problem, pack_params
+from .solver import NlpSolver, SolveOutput
+
+#: A self pair that never separates further than this over the joint range is structure, not a
+#: collision: skipped (the paper's same-link/parent-child rule, extended by measurement).
+STRUCTURAL_PAIR_M = 0.08
+#: Coarse pairs that never come closer than this are left out of the optimisation (speed).
+COARSE_NEVER_CLOSE_M = 0.2
+
+
+class _SharedKinematics(ArmKinematics):
+    """Coarse spheres on the fine model's joint symbol (one expression graph per arm)."""
+
+    def __init__(self, fine: ArmKinematics, model: ArmModel) -> None:
+        self.model = model
+        self.q_sym = fine.q_sym
+        self._frames = fine._frames
+        self.R_ee, self.p_ee, self.J = fine.R_ee, fine.p_ee, fine.J
+        self.fk, self.jacobian = fine.fk, fine.jacobian
+        self.radii_m = np.array([s.radius_m for s in model.spheres])
+        self.sphere_centers = self.spheres_expr(fine.q_sym)
+        import casadi as ca
+
+        self.spheres = ca.Function("coarse_spheres", [fine.q_sym], [self.sphere_centers])
+
+
+@dataclass(frozen=True)
+class ArmModels:
+    side: Side
+    fine: ArmKinematics  # the check set
+    coarse: ArmKinematics  # the cost set
+    moving_fine: np.ndarray  # indices of fine spheres that are checked against the world / other arm
+    moving_coarse: np.ndarray
+
+
+@functools.cache
+def arm_models(side: Side) -> ArmModels:
+    """Kinematics and sphere sets of one arm (built once per process, ~1 s)."""
+    fine0 = ArmKinematics(load_arm_model(side))
+    fine = ArmKinematics(prune_structural_pairs(fine0, never_apart_m=STRUCTURAL_PAIR_M))
+    c0 = _SharedKinematics(fine, coarse_model(fine.model))
+    coarse = _SharedKinematics(fine, prune_structural_pairs(
+        c0, never_apart_m=STRUCTURAL_PAIR_M, never_close_m=COARSE_NEVER_CLOSE_M))
+    mf = np.array([i for i, s in enumerate(fine.model.spheres) if s.link not in FIXED_HEIGHT_LINKS])
+    mc = np.array([i for i, s in enumerate(coarse.model.spheres) if s.link not in FIXED_HEIGHT_LINKS])
+    return ArmModels(side, fine, coarse, mf, mc)
+
+
+_SOLVERS: dict[tuple, NlpSolver] = {}
+
+
+def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolver, ProblemSpec]:
+    """The solver of this structure, built once per process (and compiled once per machine)."""
+    models = arm_models(side)
+    other = arm_models("right" if side == "left" else "left")
+    spec = ProblemSpec(side, terms.collision, terms.environment, terms.singularity, terms.ik_form,
+                       terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0)
+    opts = {"kind": solver.kind, "max_iter": solver.max_iter, "tol": solver.tol}
+    key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen and solver.kind == "gauss_newton",
+           solver.cache_dir)
+    if key not in _SOLVERS:
+        from pathlib import Path
+
+        prob = build_problem(models.fine, models.coarse, spec)
+        _SOLVERS[key] = NlpSolver(prob, **opts, codegen=solver.codegen,
+                                  cache_dir=Path(solver.cache_dir) if solver.cache_dir else None,
+                                  key=spec.key(models.coarse.model, opts))
+    return _SOLVERS[key], spec
+
+
+@dataclass(frozen=True)
+class Checks:
+    """What the safety filter measures at one q."""
+
+    self_m: float  # min surface distance over checked self pairs
+    other_m: float  # min surface distance to the other arm (inf if none)
+    env_m: float  # min surface distance to table, pedestal, floor
+    sigma_min: float
+
+    @property
+    def min_sphere_m(self) -> float:
+        return min(self.self_m, self.other_m, self.env_m)
+
+
+@dataclass(frozen=True)
+class ArmStep:
+    q_rad: np.ndarray
+    solve: SolveOutput | None  # None: no solve (hold)
+    checks: Checks
+    backoff: float  # fraction of the solver's step that was kept (1: all of it)
+    sin_active: bool
+    active_pairs: int  # fine pairs/obstacles within margin + activation
+    pos_err_m: float
+    rot_err_rad: float
+    rejected_solution: bool = False
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+
+
+def _box_sdf_np(c: np.ndarray, center: tuple, half: tuple) -> np.ndarray:
+    d = np.abs(c - np.asarray(center)) - np.asarray(half)
+    return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+
+
+class ArmController:
+    """Solve and filter one arm. Pure logic: numpy in, numpy out."""
+
+    def __init__(self, side: Side, config: ArmControlConfig) -> None:
+        self.side = side
+        self.config = config
+        self.models = arm_models(side)
+        self.other_models = arm_models("right" if side == "left" else "left")
+        self.solver, self.spec = get_solver(side, config.terms, config.solver)
+        m = self.models.fine.model
+        s = config.safety
+        self.q_lo = m.q_min_rad + s.limit_inset_rad
+        self.q_hi = m.q_max_rad - s.limit_inset_rad
+        self.v_max = np.asarray(s.v_max_rad_s, float)
+        pairs = np.asarray(m.self_pairs, dtype=np.int64).reshape(-1, 2)
+        self._pi, self._pj = pairs[:, 0], pairs[:, 1]
+        self._r = self.models.fine.radii_m
+
+    # -- geometry of the other arm, as this arm sees it
+    def other_spheres(self, q_other: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r of the other arm at ``q_other``."""
+        if q_other is None:
+            return None, None
+        om = self.other_models
+        fine = np.c_[om.fine.centers_world(q_other), om.fine.radii_m]
+        coarse = np.c_[om.coarse.centers_world(q_other), om.coarse.radii_m]
+        return fine, coarse
+
+    def checks(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, int]:
+        C = self.models.fine.centers_world(q)
+        r = self._r
+        d_self = np.linalg.norm(C[self._pi] - C[self._pj], axis=1) - r[self._pi] - r[self._pj]
+        mv = self.models.moving_fine
+        Cm, rm = C[mv], r[mv]
+        env = [_box_sdf_np(Cm, c, h) - rm for c, h in OBSTACLE_BOXES] + [Cm[:, 2] - FLOOR_Z - rm]
+        d_env = np.concatenate(env)
+        if other_fine is not None:
+            d_other = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2)
+                       - rm[:, None] - other_fine[None, :, 3]).ravel()
+        else:
+            d_other = np.array([np.inf])
+        sig = sigma_min(self.models.fine.jac(q))
+        act = self.config.safety.margin_m + self.config.safety.activation_m
+        active = int((d_self < act).sum() + (d_env < act).sum() + (d_other < act).sum())
+        return Checks(float(d_self.min()), float(d_other.min()), float(d_env.min()), sig), active
+
+    def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
+        s = self.config.safety
+        eps = 1e-9
+        for now, before, floor in ((c.self_m, c_prev.self_m, s.margin_m), (c.other_m, c_prev.other_m, s.margin_m),
+                                   (c.env_m, c_prev.env_m, s.margin_m)):
+            if now < floor and now < before - eps:  # below the floor and not improving
+                return False
+        if self.config.terms.singularity and c.sigma_min < s.sigma_floor and c.sigma_min < c_prev.sigma_min - eps:
+            return False
+        return True
+
+    def bounds(self, q_prev: np.ndarray, dt_s: float, startup: bool) -> tuple[np.ndarray, np.ndarray]:
+        s = self.config.safety
+        dq = self.v_max * min(max(dt_s, 0.0), s.dt_max_s) * (s.startup_speed_scale if startup else 1.0)
+        lo = np.clip(self.q_lo, q_prev - dq, q_prev + dq)
+        hi = np.clip(self.q_hi, q_prev - dq, q_prev + dq)
+        return lo, hi
+
+    def hold(self, q_prev: np.ndarray, q_other: np.ndarray | None = None) -> ArmStep:
+        of, _ = self.other_spheres(q_other)
+        c, active = self.checks(q_prev, of)
+        return ArmStep(q_prev.copy(), None, c, 0.0, False, active, float("nan"), float("nan"))
+
+    def step(self, q_prev: np.ndarray, T_world_target: np.ndarray, *, dt_s: float,
+             q_other: np.ndarray | None = None, startup: bool = False) -> ArmStep:
+        q_prev = np.asarray(q_prev, float)
+        if q_prev.shape != (7,) or not np.all(np.isfinite(q_prev)):
+            raise ValueError(f"q_prev must be 7 finite numbers, got {q_prev!r}")
+        T = np.asarray(T_world_target, float)
+        other_fine, other_coarse = self.other_spheres(q_other)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            st = self.hold(q_prev, q_other)
+            return ArmStep(st.q_rad, None, st.checks, 0.0, False, st.active_pairs, st.pos_err_m,
+                           st.rot_err_rad, notes=("non-finite target: hold",))
+        s, w = self.config.safety, self.config.weights
+        lo, hi = self.bounds(q_prev, dt_s, startup)
+        sig_prev = sigma_min(self.models.fine.jac(q_prev))
+        sin_active = bool(self.config.terms.singularity and sig_prev < s.s_low)
+        scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
+                   "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
+                   "sin_active": float(sin_active), "d_act_m": s.margin_m + s.activation_m,
+                   "lambda_sin": s.manipulability_lambda, "paper_pos": w.paper_pos_per_m,
+                   "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
+        p = pack_params(q_prev=q_prev, T_target=T, scalars=scalars,
+                        other_spheres=other_coarse if self.spec.n_other else None, n_other=self.spec.n_other)
+        q0 = np.clip(q_prev, lo, hi)
+        out = self.solver.solve(q0, lo, hi, p)
+        q_sol = out.q_rad
+        rejected = not np.all(np.isfinite(q_sol))
+        if rejected:
+            q_sol = q0
+        q_sol = np.clip(q_sol, lo, hi)  # the solver honours bounds to its tolerance: make it exact
+        c_prev, _ = self.checks(q_prev, other_fine)
+        kept, q_cmd, c_cmd, active = 0.0, q0, None, 0
+        t = 1.0
+        for _ in range(s.filter_steps):
+            q_try = np.clip(q_prev + t * (q_sol - q_prev), lo, hi)
+            c_try, act = self.checks(q_try, other_fine)
+            if self._acceptable(c_try, c_prev):
+                kept, q_cmd, c_cmd, active = t, q_try, c_try, act
+                break
+            t *= 0.5
+        if c_cmd is None:  # nothing along the step passed: hold (q0 is q_prev clipped into the bounds)
+            c_cmd, active = self.checks(q0, other_fine)
+            if not self._acceptable(c_cmd, c_prev):
+                q_cmd, (c_cmd, active) = q_prev.copy(), self.checks(q_prev, other_fine)
+        T_cmd = self.models.fine.T_world_ee(q_cmd)
+        pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
+        rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
+        return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected)

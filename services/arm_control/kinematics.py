@@ -1,0 +1,314 @@
+"""Symbolic (CasADi) forward kinematics, Jacobian and collision spheres of one xArm7 + hand.
+
+``pinocchio.casadi`` is not in the ``pin`` wheels, so the chain is rebuilt here from the
+Pinocchio model's joint placements: ``T_world_j = T_world_parent · M_j · Rz(q_j)`` (every xArm7
+joint is a revolute about its local z). Tests check it against Pinocchio to 1e-9.
+
+Frames:
+- ``world``: the bimanual world (z up, +x towards the table); the arm base sits at
+  ``BIMANUAL_BASE_POS_M[side]`` with identity rotation.
+- ``ee``: the *operator-wrist-aligned* frame on the hand: origin at the hand base (= link7
+  origin), x out of the palm (hand base +y), y = -(hand base x), z towards the fingers. Both
+  hands use the same axes as the operator wrist frame of :mod:`bunny.frames`, so an IK target is
+  simply a wrist pose.
+
+The hand's finger joints are not arm-control's to move: finger spheres are taken at a nominal
+(open) finger pose and treated as rigid on link7, optionally inflated (see ``HandSphereConfig``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import pinocchio as pin
+
+from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, Side, load_pinocchio, load_spheres
+from bunny.robots.spheres import moving_body_parents
+
+#: Hand base frame -> operator-wrist-aligned ee frame (columns: ee axes in hand-base coordinates).
+R_HANDBASE_EE = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+#: Links that never move (relative to the world) or only spin about the vertical base axis:
+#: their spheres are skipped against the world obstacles (they stand on the pedestal).
+FIXED_HEIGHT_LINKS = ("link_base", "link1")
+
+
+@dataclass(frozen=True)
+class ArmSphere:
+    """A collision sphere rigidly attached to the frame of arm joint ``joint`` (0 = base)."""
+
+    link: str  # the link it came from (hand fingers keep their own link name)
+    joint: int  # 0: base (fixed), 1..7: after joint1..joint7
+    center_m: np.ndarray  # (3,) in that joint's frame
+    radius_m: float
+    body: str  # moving body for the adjacency rule (fingers count as link7)
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """Numbers of one arm, extracted once from Pinocchio (no CasADi in here)."""
+
+    side: Side
+    joint_names: tuple[str, ...]
+    q_min_rad: np.ndarray  # (7,)
+    q_max_rad: np.ndarray  # (7,)
+    v_limit_rad_s: np.ndarray  # (7,) the model's velocity limits
+    M_parent_joint: tuple[np.ndarray, ...]  # 7 × (4, 4): joint placement in its parent joint frame
+    T_world_base: np.ndarray  # (4, 4)
+    T_j7_ee: np.ndarray  # (4, 4): ee frame in the joint7 frame
+    spheres: tuple[ArmSphere, ...]
+    self_pairs: tuple[tuple[int, int], ...]  # sphere index pairs checked within this arm
+
+
+def _se3(M: pin.SE3) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = M.rotation, M.translation
+    return T
+
+
+def load_arm_model(side: Side, *, finger_stride: int = 2, finger_inflate_m: float = 0.005,
+                   palm_spheres: bool = True, finger_spheres: bool = True) -> ArmModel:
+    """The arm (+ rigid hand envelope) of ``side``, joints mapped by name from Pinocchio.
+
+    ``finger_stride``: keep every n-th finger sphere (plus the tip), inflated by ``finger_inflate_m``
+    so the kept ones still cover the finger capsule.
+    """
+    model = load_pinocchio("arm_hand", side)
+    data = model.createData()
+    jids = [model.getJointId(n) for n in ARM_JOINT_NAMES]
+    for k, jid in enumerate(jids):
+        if jid >= model.njoints:
+            raise ValueError(f"joint {ARM_JOINT_NAMES[k]} not in the {side} arm model")
+        expect_parent = 0 if k == 0 else jids[k - 1]
+        if model.parents[jid] != expect_parent:
+            raise ValueError(f"{ARM_JOINT_NAMES[k]} is not a child of the previous arm joint")
+    iq = [model.joints[j].idx_q for j in jids]
+    q_min = np.array([model.lowerPositionLimit[i] for i in iq])
+    q_max = np.array([model.upperPositionLimit[i] for i in iq])
+    v_lim = np.array([model.velocityLimit[model.joints[j].idx_v] for j in jids])
+    M = tuple(_se3(model.jointPlacements[j]) for j in jids)
+
+    base_fid = model.getFrameId("base")
+    if model.frames[base_fid].parentJoint != jids[-1]:
+        raise ValueError("hand base is not attached to joint7")
+    T_j7_base = _se3(model.frames[base_fid].placement)
+    T_base_ee = np.eye(4)
+    T_base_ee[:3, :3] = R_HANDBASE_EE
+    T_j7_ee = T_j7_base @ T_base_ee
+
+    T_world_base = np.eye(4)
+    T_world_base[:3, 3] = BIMANUAL_BASE_POS_M[side]
+
+    # Nominal finger pose: all hand joints at 0 (open hand).
+    q0 = pin.neutral(model)
+    pin.forwardKinematics(model, data, q0)
+    pin.updateFramePlacements(model, data)
+    joint_of = {0: 0, **{jid: k + 1 for k, jid in enumerate(jids)}}
+    tree = moving_body_parents("arm_hand")
+    spheres: list[ArmSphere] = []
+    by_link: dict[str, list] = {}
+    for s in load_spheres("arm_hand", side):
+        by_link.setdefault(s.link, []).append(s)
+    for link, items in by_link.items():
+        fid = model.getFrameId(link)
+        frame = model.frames[fid]
+        is_finger = link not in ("base",) and not link.startswith("link")
+        if link == "base" and not palm_spheres:
+            continue
+        if is_finger:
+            if not finger_spheres:
+                continue
+            keep = [i for i in range(len(items)) if i % finger_stride == 0 or i == len(items) - 1]
+            # Express in the joint7 frame at the nominal finger pose: rigid on link7.
+            T_j7_link = np.linalg.inv(data.oMi[jids[-1]].homogeneous) @ data.oMf[fid].homogeneous
+            for i in keep:
+                c = T_j7_link[:3, :3] @ np.asarray(items[i].center_m) + T_j7_link[:3, 3]
+                spheres.append(ArmSphere(link, 7, c, items[i].radius_m + finger_inflate_m, "link7"))
+            continue
+        parent_joint = frame.parentJoint
+        if parent_joint not in joint_of:
+            raise ValueError(f"link {link} does not hang on an arm joint")
+        T_j_link = _se3(frame.placement)
+        body = tree[link][0]
+        for s in items:
+            c = T_j_link[:3, :3] @ np.asarray(s.center_m) + T_j_link[:3, 3]
+            spheres.append(ArmSphere(link, joint_of[parent_joint], c, s.radius_m, body))
+    pairs = []
+    for i, si in enumerate(spheres):
+        mi, pi_ = tree[si.body]
+        for j in range(i + 1, len(spheres)):
+            mj, pj = tree[spheres[j].body]
+            if mi == mj or pi_ == mj or pj == mi:  # same moving body or parent-child: skipped
+                continue
+            pairs.append((i, j))
+    return ArmModel(side, tuple(ARM_JOINT_NAMES), q_min, q_max, v_lim, M, T_world_base, T_j7_ee,
+                    tuple(spheres), tuple(pairs))
+
+
+def _rz(q: ca.SX) -> ca.SX:
+    c, s = ca.cos(q), ca.sin(q)
+    R = ca.SX.eye(3)
+    R[0, 0], R[0, 1], R[1, 0], R[1, 1] = c, -s, s, c
+    return R
+
+
+class ArmKinematics:
+    """CasADi expressions and functions of one arm; ``q`` is (7,) in ``ARM_JOINT_NAMES`` order."""
+
+    def __init__(self, model: ArmModel) -> None:
+        self.model = model
+        q = ca.SX.sym("q", 7)
+        self.q_sym = q
+        R_w, p_w = ca.SX(model.T_world_base[:3, :3]), ca.SX(model.T_world_base[:3, 3])
+        # joint frames in the world, index 0 = base, k = after joint k
+        self._frames: list[tuple[ca.SX, ca.SX]] = [(R_w, p_w)]
+        for k in range(7):
+            Mk = model.M_parent_joint[k]
+            R = R_w @ ca.SX(Mk[:3, :3])
+            p_w = p_w + R_w @ ca.SX(Mk[:3, 3])
+            R_w = R @ _rz(q[k])
+            self._frames.append((R_w, p_w))
+        R7, p7 = self._frames[7]
+        self.R_ee = R7 @ ca.SX(model.T_j7_ee[:3, :3])
+        self.p_ee = p7 + R7 @ ca.SX(model.T_j7_ee[:3, 3])
+        # Geometric Jacobian at the ee origin, world-aligned: rows (v, ω), column k: (z_k × (p_ee - p_k), z_k).
+        cols = []
+        for k in range(1, 8):
+            Rk, pk = self._frames[k]
+            z = Rk[:, 2]
+            cols.append(ca.vertcat(ca.cross(z, self.p_ee - pk), z))
+        self.J = ca.horzcat(*cols)
+        self.sphere_centers = self.spheres_expr(q)  # (3, n)
+        self.fk = ca.Function("fk", [q], [self.p_ee, self.R_ee], ["q"], ["p_ee", "R_ee"])
+        self.jacobian = ca.Function("ee_jacobian", [q], [self.J], ["q"], ["J"])
+        self.spheres = ca.Function("spheres", [q], [self.sphere_centers], ["q"], ["centers"])
+        self.radii_m = np.array([s.radius_m for s in model.spheres])
+
+    def spheres_expr(self, q: ca.SX) -> ca.SX:
+        if q is not self.q_sym:
+            raise ValueError("spheres_expr is built on the model's own symbol")
+        cols = []
+        for s in self.model.spheres:
+            R, p = self._frames[s.joint]
+            cols.append(p + R @ ca.SX(s.center_m))
+        return ca.horzcat(*cols)
+
+    # -- numeric helpers (numpy in, numpy out)
+    def T_world_ee(self, q_rad: np.ndarray) -> np.ndarray:
+        p, R = self.fk(q_rad)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.asarray(R), np.asarray(p).ravel()
+        return T
+
+    def jac(self, q_rad: np.ndarray) -> np.ndarray:
+        return np.asarray(self.jacobian(q_rad))
+
+    def centers_world(self, q_rad: np.ndarray) -> np.ndarray:
+        """(n, 3) sphere centres in the world."""
+        return np.asarray(self.spheres(q_rad)).T
+
+
+def sigma_min(J: np.ndarray) -> float:
+    """Smallest singular value of a (6, 7) Jacobian."""
+    return float(np.linalg.svd(J, compute_uv=False)[-1])
+
+
+def manipulability(J: np.ndarray) -> float:
+    """Yoshikawa's index √det(J Jᵀ)."""
+    return float(np.sqrt(max(np.linalg.det(J @ J.T), 0.0)))
+
+
+def enclosing_clusters(centers: np.ndarray, radii: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``k`` spheres that each enclose whole member spheres (deterministic k-means).
+
+    Used for the optimiser's coarse sphere set: every fine sphere lies inside one coarse sphere,
+    so a coarse distance is never larger than the fine distance it stands for.
+    """
+    n = len(centers)
+    if k >= n:
+        return centers.copy(), radii.copy()
+    # farthest-point initialisation from the centroid, then Lloyd iterations
+    idx = [int(np.argmax(np.linalg.norm(centers - centers.mean(0), axis=1)))]
+    while len(idx) < k:
+        d = np.min(np.linalg.norm(centers[:, None] - centers[idx][None], axis=2), axis=1)
+        idx.append(int(np.argmax(d)))
+    mu = centers[idx].copy()
+    for _ in range(20):
+        label = np.argmin(np.linalg.norm(centers[:, None] - mu[None], axis=2), axis=1)
+        mu = np.array([centers[label == c].mean(0) if np.any(label == c) else mu[c] for c in range(k)])
+    label = np.argmin(np.linalg.norm(centers[:, None] - mu[None], axis=2), axis=1)
+    out_c, out_r = [], []
+    for c in range(k):
+        members = label == c
+        if not np.any(members):
+            continue
+        out_c.append(mu[c])
+        out_r.append(float(np.max(np.linalg.norm(centers[members] - mu[c], axis=1) + radii[members])))
+    return np.array(out_c), np.array(out_r)
+
+
+#: Coarse spheres per moving body for the optimiser (the hand and its fingers count as link7).
+DEFAULT_COARSE_SPHERES: dict[str, int] = {
+    "link_base": 2, "link1": 3, "link2": 2, "link3": 2, "link4": 3, "link5": 2, "link6": 2, "link7": 5,
+}
+
+
+def coarse_model(model: ArmModel, per_body: dict[str, int] | None = None) -> ArmModel:
+    """The same arm with each moving body's spheres replaced by a few enclosing ones."""
+    per_body = per_body or DEFAULT_COARSE_SPHERES
+    tree = moving_body_parents("arm_hand")
+    spheres: list[ArmSphere] = []
+    bodies: dict[str, list[ArmSphere]] = {}
+    for s in model.spheres:
+        bodies.setdefault(s.body, []).append(s)
+    for body, items in bodies.items():
+        joints = {s.joint for s in items}
+        if len(joints) != 1:
+            raise ValueError(f"body {body} spans several joints: {sorted(joints)}")
+        k = per_body.get(body, len(items))
+        c, r = enclosing_clusters(np.array([s.center_m for s in items]), np.array([s.radius_m for s in items]), k)
+        spheres += [ArmSphere(body, items[0].joint, ci, float(ri), body) for ci, ri in zip(c, r, strict=True)]
+    pairs = []
+    for i, si in enumerate(spheres):
+        mi, pi_ = tree[si.body]
+        for j in range(i + 1, len(spheres)):
+            mj, pj = tree[spheres[j].body]
+            if mi == mj or pi_ == mj or pj == mi:
+                continue
+            pairs.append((i, j))
+    return ArmModel(model.side, model.joint_names, model.q_min_rad, model.q_max_rad, model.v_limit_rad_s,
+                    model.M_parent_joint, model.T_world_base, model.T_j7_ee, tuple(spheres), tuple(pairs))
+
+
+def sample_configurations(model: ArmModel, n: int = 3000, seed: int = 7) -> np.ndarray:
+    """(n, 7) deterministic joint samples within the limits (continuous joints within ±π)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.maximum(model.q_min_rad, -np.pi), np.minimum(model.q_max_rad, np.pi)
+    return rng.uniform(lo, hi, (n, 7))
+
+
+def pair_distance_range(kin: ArmKinematics, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Min and max surface distance [m] of every self pair over the configurations ``Q`` (n, 7)."""
+    pairs = np.asarray(kin.model.self_pairs, dtype=np.int64).reshape(-1, 2)
+    C = np.asarray(kin.spheres.map(len(Q))(Q.T)).reshape(3, len(Q), -1)
+    r = kin.radii_m
+    d = np.linalg.norm(C[:, :, pairs[:, 0]] - C[:, :, pairs[:, 1]], axis=0) - r[pairs[:, 0]] - r[pairs[:, 1]]
+    return d.min(0), d.max(0)
+
+
+def prune_structural_pairs(kin: ArmKinematics, *, never_apart_m: float, never_close_m: float | None = None,
+                           Q: np.ndarray | None = None) -> ArmModel:
+    """Drop self pairs that never separate beyond ``never_apart_m`` over the joint range (parts of
+    one joint's structure, e.g. shoulder spheres two links apart: checking them would only block
+    motion) and, if given, pairs that never come closer than ``never_close_m`` (speed)."""
+    Q = sample_configurations(kin.model) if Q is None else Q
+    dmin, dmax = pair_distance_range(kin, Q)
+    keep = dmax >= never_apart_m
+    if never_close_m is not None:
+        keep &= dmin <= never_close_m
+    m = kin.model
+    pairs = tuple(p for p, k in zip(m.self_pairs, keep, strict=True) if k)
+    return ArmModel(m.side, m.joint_names, m.q_min_rad, m.q_max_rad, m.v_limit_rad_s, m.M_parent_joint,
+                    m.T_world_base, m.T_j7_ee, m.spheres, pairs)

@@ -1,0 +1,166 @@
+"""L_arm = L_ik + L_sin + L_col (+ smoothing, environment) as CasADi expressions.
+
+The default forms are sums of squared residuals ``L = Σ r_k(q)²`` so a Gauss-Newton Hessian
+``2 JᵣᵀJᵣ`` is available (the exact Hessian diverged with these terms; see prior-art.md):
+
+- IK: ``r_pos = √w_pos (p_ee − p_t)``, ``r_rot = √(w_rot/2) vec(R_ee − R_t)`` (‖R_ee − R_t‖²_F =
+  8 sin²(θ/2), so ``Σ r_rot² = 4 w_rot sin²(θ/2) ≈ w_rot θ²``: smooth everywhere, even at θ = π).
+- smoothing: ``r = √w_smooth (q − q_prev)``.
+- collision (hinge): ``r_ij = √w_col max(0, d_act − d_ij)``, ``d_ij = |c_i − c_j| − r_i − r_j``, over
+  this arm's pairs (same body and parent-child skipped) and pairs with the other arm's spheres
+  (world positions given as a parameter: each arm sees the other's current command).
+- environment: ``r_j = √w_env max(0, d_act − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor.
+- singularity: ``r = √w_sin · a · max(0, 1 − m(q)/λ)``, ``m = √det(JJᵀ)``; ``a`` ∈ {0, 1} is set per
+  solve from σ_min(J(q_prev)) < s_low (the paper's trigger).
+
+The paper's own forms (``ik_form="paper"``: ``β_pos|Δp| + β_rot θ``; ``collision_form="paper"``:
+``β_col / (Σ d_ij + ε)``) are added as plain scalar costs and need IPOPT.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+
+import casadi as ca
+import numpy as np
+
+from bunny.robots.description import FLOOR_Z_M, PEDESTAL_GEOM, TABLE_GEOM
+
+from .kinematics import FIXED_HEIGHT_LINKS, ArmKinematics, ArmModel
+
+#: Static obstacles of the bimanual scene: (centre, half size) boxes [m].
+OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
+    (TABLE_GEOM.center_m, TABLE_GEOM.half_size_m),
+    (PEDESTAL_GEOM.center_m, PEDESTAL_GEOM.half_size_m),
+)
+FLOOR_Z = FLOOR_Z_M
+
+#: Names of the scalar parameters, in order, after q_prev (7), p_t (3), R_t (9, column-major).
+SCALAR_PARAMS = ("w_pos", "w_rot", "w_smooth", "w_col", "w_env", "w_sin", "sin_active",
+                 "d_act_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps")
+
+
+@dataclass(frozen=True)
+class ProblemSpec:
+    """The structure of one arm's problem (what a built solver depends on)."""
+
+    side: str
+    collision: bool
+    environment: bool
+    singularity: bool
+    ik_form: str = "squared"
+    collision_form: str = "hinge"
+    n_other: int = 0  # the other arm's coarse spheres seen as parameters
+
+    def key(self, model: ArmModel, extra: dict | None = None) -> str:
+        """Hash of the spec, the model numbers and solver options: the cache key."""
+        h = hashlib.sha256(json.dumps({**asdict(self), **(extra or {})}, sort_keys=True).encode())
+        for M in (*model.M_parent_joint, model.T_world_base, model.T_j7_ee):
+            h.update(np.round(M, 12).tobytes())
+        for s in model.spheres:
+            h.update(np.round(np.r_[s.center_m, s.radius_m, s.joint], 12).tobytes())
+        h.update(np.asarray(model.self_pairs, dtype=np.int64).tobytes())
+        h.update(repr(OBSTACLE_BOXES).encode() + repr(FLOOR_Z).encode())
+        return h.hexdigest()[:16]
+
+
+@dataclass
+class Problem:
+    """Symbols and expressions of one arm's NLP (x = q, p = parameters)."""
+
+    spec: ProblemSpec
+    x: ca.SX
+    p: ca.SX
+    f: ca.SX  # total cost
+    r: ca.SX  # least-squares residuals (f = Σ r² + scalar paper terms)
+    n_param: int
+    H_gn: ca.SX  # Gauss-Newton Hessian 2 JᵣᵀJᵣ (valid when no paper terms)
+
+    @property
+    def least_squares(self) -> bool:
+        return self.spec.ik_form == "squared" and not (self.spec.collision and self.spec.collision_form == "paper")
+
+
+def _box_sdf(c: ca.SX, center: tuple[float, ...], half: tuple[float, ...]) -> ca.SX:
+    d = ca.fabs(c - ca.DM(center)) - ca.DM(half)
+    outside = ca.sqrt(ca.sumsqr(ca.fmax(d, 0)) + 1e-12)
+    inside = ca.fmin(ca.mmax(d), 0)
+    return outside + inside
+
+
+def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) -> Problem:
+    """The NLP of one arm. ``kin`` gives the ee pose and Jacobian, ``coarse`` the cost spheres
+    (both on the same joint symbols)."""
+    q = kin.q_sym
+    if coarse.q_sym is not q:
+        raise ValueError("kin and coarse must share the joint symbol")
+    q_prev = ca.SX.sym("q_prev", 7)
+    p_t = ca.SX.sym("p_t", 3)
+    R_t = ca.reshape(ca.SX.sym("R_t", 9), 3, 3)
+    sc = {n: ca.SX.sym(n) for n in SCALAR_PARAMS}
+    other = ca.SX.sym("other", 4, spec.n_other) if spec.n_other else ca.SX(4, 0)  # rows x, y, z, r
+    p = ca.vertcat(q_prev, p_t, ca.vec(R_t), *sc.values(), ca.vec(other))
+
+    res: list[ca.SX] = []
+    scalar = ca.SX(0)
+    dp = kin.p_ee - p_t
+    if spec.ik_form == "squared":
+        res += [ca.sqrt(sc["w_pos"]) * dp, ca.sqrt(sc["w_rot"] / 2) * ca.vec(kin.R_ee - R_t)]
+    else:
+        cos_theta = (ca.trace(R_t.T @ kin.R_ee) - 1) / 2
+        theta = ca.acos(ca.fmin(ca.fmax(cos_theta, -1 + 1e-9), 1 - 1e-9))
+        scalar += sc["paper_pos"] * ca.sqrt(ca.sumsqr(dp) + 1e-12) + sc["paper_rot"] * theta
+    res.append(ca.sqrt(sc["w_smooth"]) * (q - q_prev))
+
+    C, rad = coarse.sphere_centers, coarse.radii_m
+    if spec.collision:
+        dists = []
+        for i, j in coarse.model.self_pairs:
+            dists.append(ca.norm_2(C[:, i] - C[:, j]) - rad[i] - rad[j])
+        moving = [i for i, s in enumerate(coarse.model.spheres) if s.link not in FIXED_HEIGHT_LINKS]
+        for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
+            for j in range(spec.n_other):
+                dists.append(ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j])
+        d = ca.vertcat(*dists)
+        if spec.collision_form == "hinge":
+            res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_m"] - d))
+        else:
+            scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
+    if spec.environment:
+        envs = []
+        for i, s in enumerate(coarse.model.spheres):
+            if s.link in FIXED_HEIGHT_LINKS:
+                continue
+            c = C[:, i]
+            for center, half in OBSTACLE_BOXES:
+                envs.append(_box_sdf(c, center, half) - rad[i])
+            envs.append(c[2] - FLOOR_Z - rad[i])
+        res.append(ca.sqrt(sc["w_env"]) * ca.fmax(0, sc["d_act_m"] - ca.vertcat(*envs)))
+    if spec.singularity:
+        m = ca.sqrt(ca.det(kin.J @ kin.J.T) + 1e-12)
+        res.append(ca.sqrt(sc["w_sin"]) * sc["sin_active"] * ca.fmax(0, 1 - m / sc["lambda_sin"]))
+    r = ca.vertcat(*res)
+    f = ca.sumsqr(r) + scalar
+    Jr = ca.jacobian(r, q)
+    H = 2 * (Jr.T @ Jr)
+    return Problem(spec, q, p, f, r, int(p.numel()), H)
+
+
+def pack_params(*, q_prev: np.ndarray, T_target: np.ndarray, scalars: dict[str, float],
+                other_spheres: np.ndarray | None, n_other: int) -> np.ndarray:
+    """The parameter vector of :func:`build_problem`; ``other_spheres`` (n_other, 4): x, y, z, r
+    in the world (None: far away, i.e. no other arm)."""
+    missing = set(SCALAR_PARAMS) - scalars.keys()
+    if missing:
+        raise ValueError(f"missing scalar parameters: {sorted(missing)}")
+    if other_spheres is None:
+        other = np.zeros((4, n_other))
+        other[2] = 1e3  # a kilometre up: no pair is active
+    else:
+        other = np.asarray(other_spheres, float).T
+    if other.shape != (4, n_other):
+        raise ValueError(f"other_spheres must be ({n_other}, 4), got {other.T.shape}")
+    return np.concatenate([q_prev, T_target[:3, 3], T_target[:3, :3].ravel(order="F"),
+                           [scalars[n] for n in SCALAR_PARAMS], other.ravel(order="F")])

@@ -1,0 +1,181 @@
+"""Wiring: hand-tracking frames and joint states in, arm joint commands out, init/clutch requests."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from bunny import keys
+from bunny.bus import CONTROL, Latest, Publisher
+from bunny.messages import (
+    SIDES,
+    ArmInitRequest,
+    ArmJointCommand,
+    ClutchRequest,
+    CommandReply,
+    HandTrackingFrame,
+    JointState,
+    Side,
+)
+from bunny.service import Service, main
+from bunny_services.arm_control.config import ArmControlConfig
+from bunny_services.arm_control.controller import ArmController, ArmStep
+from bunny_services.arm_control.teleop import TeleopMapper
+
+OTHER: dict[Side, Side] = {"left": "right", "right": "left"}
+
+
+class ArmControl(Service[ArmControlConfig]):
+    """Operator wrist poses -> joint commands for both xArm7 arms (IK + collision + singularity)."""
+
+    name = "arm-control"
+    config_model = ArmControlConfig
+
+    def start(self) -> None:
+        cfg = self.config
+        self._lock = threading.Lock()
+        self.controllers = {s: ArmController(s, cfg) for s in SIDES}  # builds/loads the solvers
+        self.teleop = TeleopMapper(cfg.teleop)
+        self.pubs: dict[Side, Publisher[ArmJointCommand]] = {
+            s: self.bus.publisher(keys.arm_command(s), ArmJointCommand, qos=CONTROL) for s in SIDES}
+        self.frames: Latest[HandTrackingFrame] = self.bus.latest(keys.HAND_FRAMES, HandTrackingFrame)
+        self.states: dict[Side, Latest[JointState]] = {
+            s: self.bus.latest(keys.joint_state(s), JointState) for s in SIDES}
+        self.bus.serve(keys.rpc(self.name, "init"), ArmInitRequest, self._on_init)
+        self.bus.serve(keys.rpc(self.name, "clutch"), ClutchRequest, self._on_clutch)
+        self.q_cmd: dict[Side, np.ndarray | None] = {s: None for s in SIDES}
+        self._last_cmd_s: dict[Side, float] = {s: 0.0 for s in SIDES}
+        self._last_seq: int | None = None
+        self._last_frame_s = 0.0
+        self._last_hold_s = 0.0
+        self._solve_ms: dict[Side, deque[float]] = {s: deque(maxlen=512) for s in SIDES}
+        self._last_step: dict[Side, ArmStep | None] = {s: None for s in SIDES}
+        self._last_solved: dict[Side, ArmStep | None] = {s: None for s in SIDES}
+
+    # -- requests (Zenoh threads)
+    def _on_init(self, req: ArmInitRequest) -> CommandReply:
+        with self._lock:
+            self.teleop.request_init(req.mode, req.motion_scale)
+        self.counters.inc("requests/init")
+        return CommandReply(ok=True, detail=f"{req.mode}: hold both hands still for "
+                                             f"{self.config.teleop.stable_hold_s:g} s to engage")
+
+    def _on_clutch(self, req: ClutchRequest) -> CommandReply:
+        with self._lock:
+            state = self.teleop.set_clutch(req.engaged)
+        self.counters.inc("requests/clutch")
+        return CommandReply(ok=True, detail=state)
+
+    # -- the loop
+    def run(self, stop: threading.Event) -> None:
+        from bunny.loop import RateLoop
+
+        loop = RateLoop(self.config.loop_hz)
+        self.loops["control"] = loop
+        while loop.wait(stop):
+            self._sync_states()
+            got = self.frames.get()
+            now = time.monotonic()
+            if got is not None and got.msg.seq != self._last_seq:
+                self._last_seq = got.msg.seq
+                age_s = (time.time_ns() - got.msg.capture_stamp_ns) * 1e-9
+                if age_s > self.config.teleop.max_frame_age_s:
+                    self.counters.inc("rejected/stale_frame")
+                else:
+                    self._last_frame_s = now
+                    self._on_frame(got.msg, now)
+                    continue
+            if now - self._last_frame_s > self.config.teleop.stale_after_s and \
+                    now - self._last_hold_s >= 1.0 / self.config.hold_publish_hz:
+                self._last_hold_s = now
+                self._publish_hold(-1)
+
+    def _sync_states(self) -> None:
+        for s in SIDES:
+            st = self.states[s].get()
+            if st is None:
+                continue
+            q_meas = st.msg.arm_q_rad
+            if self.q_cmd[s] is None:
+                self.q_cmd[s] = q_meas.copy()
+                self.log.info("%s arm: starting from the measured state", s)
+            elif np.max(np.abs(q_meas - self.q_cmd[s])) > self.config.state_resync_rad:
+                # the robot is not where we commanded it (clamped, blocked, moved by hand): restart there
+                self.q_cmd[s] = q_meas.copy()
+                self.counters.inc(f"{s}/resync_to_measured")
+
+    def _publish_hold(self, seq: int) -> None:
+        for s in SIDES:
+            q = self.q_cmd[s]
+            if q is not None:
+                self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=seq, q_rad=q))
+                self.counters.inc(f"{s}/hold")
+
+    def _on_frame(self, frame: HandTrackingFrame, now: float) -> None:
+        if any(self.q_cmd[s] is None for s in SIDES):
+            self.counters.inc("hold/no_joint_state")
+            return
+        ee = {s: self.controllers[s].models.fine.T_world_ee(self.q_cmd[s]) for s in SIDES}
+        wrists = {s: (getattr(frame, s).T_world_wrist if getattr(frame, s).tracked else None) for s in SIDES}
+        with self._lock:
+            out = self.teleop.update(now, wrists, ee)
+        for ev in out.events:
+            self.log.info(ev)
+            self.counters.inc("events/" + ev.split(": ")[-1].split(" (")[0].replace(" ", "_"))
+        for s in SIDES:
+            q_prev = self.q_cmd[s]
+            assert q_prev is not None
+            q_other = self.q_cmd[OTHER[s]]
+            target = out.targets[s]
+            dt = now - self._last_cmd_s[s] if self._last_cmd_s[s] else self.config.safety.dt_s
+            ctl = self.controllers[s]
+            if target is None:
+                step = ctl.hold(q_prev, q_other)
+                self.counters.inc(f"{s}/hold")
+            else:
+                step = ctl.step(q_prev, target, dt_s=dt, q_other=q_other, startup=out.startup[s])
+                if step.solve is not None:
+                    self._solve_ms[s].append(step.solve.solve_s * 1e3)
+                    self._last_solved[s] = step
+                if step.rejected_solution:
+                    self.counters.inc(f"{s}/rejected_solution")
+                if step.backoff < 1.0:
+                    self.counters.inc(f"{s}/safety_backoff")
+                sf = self.config.safety
+                if out.startup[s] and step.pos_err_m < sf.reached_pos_m and step.rot_err_rad < sf.reached_rot_rad:
+                    with self._lock:
+                        self.teleop.mark_reached(s)
+            self._last_step[s] = step
+            self.q_cmd[s] = step.q_rad
+            self._last_cmd_s[s] = now
+            self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=frame.seq,
+                                             q_rad=step.q_rad))
+
+    def gauges(self) -> dict[str, float]:
+        g: dict[str, float] = {"engaged": float(self.teleop.state == "engaged")}
+        for s in SIDES:
+            ms = np.asarray(self._solve_ms[s], float)
+            if ms.size:
+                g[f"{s}/solve_ms_p50"] = float(np.percentile(ms, 50))
+                g[f"{s}/solve_ms_p99"] = float(np.percentile(ms, 99))
+            st = self._last_step[s]
+            if st is not None:
+                g[f"{s}/min_sphere_dist_m"] = st.checks.min_sphere_m if np.isfinite(st.checks.min_sphere_m) else -1.0
+                g[f"{s}/sigma_min"] = st.checks.sigma_min
+                g[f"{s}/active_terms"] = float(st.active_pairs) + float(st.sin_active)
+                g[f"{s}/sin_active"] = float(st.sin_active)
+                g[f"{s}/startup"] = float(self.teleop.startup[s])
+            solved = self._last_solved[s]
+            if solved is not None and solved.solve is not None:
+                g[f"{s}/iterations"] = float(solved.solve.iterations)
+                g[f"{s}/backoff"] = solved.backoff
+                g[f"{s}/pos_err_m"] = solved.pos_err_m
+                g[f"{s}/rot_err_rad"] = solved.rot_err_rad
+        return g
+
+
+def cli(argv: list[str] | None = None) -> int:
+    return main(ArmControl, argv)

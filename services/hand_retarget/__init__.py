@@ -1,0 +1,1 @@
+"""Hand retargeting: the operator's finger keypoints -> joint commands of each robot hand."""

@@ -1,0 +1,239 @@
+"""Episodes -> a training dataset in the zarr layout Diffusion Policy and DP3 read.
+
+Alignment (the paper's appendix): every stream is put on one time grid by its capture stamps
+(``stamp_ns``), ``t_k = t_0 + k / rate_hz`` from the latest first sample to the earliest last
+sample of the required streams (joint states of every recorded side). Joint positions,
+commands and tactile counts are linearly interpolated; images are sample-and-hold (the latest
+frame captured at or before ``t_k``; the first frame before it arrives).
+
+Layout (zarr format 2, as ``zarr<3`` and DP's ``ReplayBuffer`` read it)::
+
+    data/stamp_ns         (N,)          int64   grid times
+    data/state            (N, Ds)       float32 per side: arm q (7), hand q (10)      [left, right]
+    data/action           (N, Da)       float32 per side: applied arm q (7), applied hand q_active (6)
+    data/img_<camera>     (N, H, W, 3)  uint8   RGB
+    data/tactile_force    (N, 30 x S)   float32 FSR counts (wire order per side)
+    data/tactile_impulse  (N, 30 x S)   float32 F_k - F_(k-1): counts per export step (0 at k = 0)
+    data/tactile_points   (N, 30 x S, 5) float32 FSR site (x, y, z) in the world by FK of the
+                                        state, force_active (F > 500), impulse_active (|I| > 50)
+    meta/episode_ends     (E,)          int64   cumulative step counts (DP's convention)
+
+Actions fall back to the commanded targets (``bunny/arm/{side}/command``, ...) when the applied
+ones were not recorded, and to the next step's measured state when neither was. Root attributes
+name every column, the rate, and each episode's file, task and success.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bunny import keys
+from bunny.messages import SIDES, Side
+from bunny.robots import ARM_JOINT_NAMES, FSR_SITE_NAMES, HAND_ACTIVE_JOINT_NAMES, HAND_JOINT_NAMES
+from bunny_services.recorder.episode_file import EpisodeFile, Stream, read_episode
+
+log = logging.getLogger("bunny.recorder.export")
+
+FORCE_THRESHOLD = 500.0
+IMPULSE_THRESHOLD = 50.0
+
+
+class ExportError(ValueError):
+    """An episode that cannot be exported (the message says which and why)."""
+
+
+@dataclass
+class Aligned:
+    """One episode on the export grid."""
+
+    stamp_ns: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+    state_names: list[str]
+    action_names: list[str]
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    tactile_force: np.ndarray | None = None
+    tactile_impulse: np.ndarray | None = None
+    tactile_points: np.ndarray | None = None
+
+
+def grid(streams: list[Stream], rate_hz: float) -> np.ndarray:
+    t0 = max(int(s.t_ns[0]) for s in streams)
+    t1 = min(int(s.t_ns[-1]) for s in streams)
+    if t1 < t0:
+        raise ExportError("the required streams do not overlap in time")
+    step_ns = 1e9 / rate_hz
+    n = int(np.floor((t1 - t0) / step_ns + 1e-9)) + 1
+    return t0 + np.round(np.arange(n) * step_ns).astype(np.int64)
+
+
+def interp(t_ns: np.ndarray, stream: Stream, values: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``values`` (M, D) sampled at ``stream.t_ns`` onto ``t_ns`` (clamped at the ends)."""
+    x = (stream.t_ns - stream.t_ns[0]).astype(np.float64)
+    xq = (t_ns - stream.t_ns[0]).astype(np.float64)
+    values = values.reshape(len(values), -1)
+    return np.stack([np.interp(xq, x, values[:, j]) for j in range(values.shape[1])], axis=1)
+
+
+def hold(t_ns: np.ndarray, stream: Stream) -> np.ndarray:
+    """Index of the latest sample at or before each ``t_ns`` (the first sample before it exists)."""
+    return np.clip(np.searchsorted(stream.t_ns, t_ns, side="right") - 1, 0, len(stream.t_ns) - 1)
+
+
+def decode_image(data_b64: str, size: tuple[int, int] | None) -> np.ndarray:
+    import base64
+
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(base64.b64decode(data_b64))).convert("RGB")
+    if size is not None and img.size != size:
+        img = img.resize(size)
+    return np.asarray(img, dtype=np.uint8)
+
+
+def _sides(ep: EpisodeFile) -> list[Side]:
+    return [s for s in SIDES if keys.joint_state(s) in ep.streams]
+
+
+def _action_stream(ep: EpisodeFile, side: Side, part: str) -> Stream | None:
+    applied = keys.applied_arm_command(side) if part == "arm" else keys.applied_hand_command(side)
+    commanded = keys.arm_command(side) if part == "arm" else keys.hand_command(side)
+    return ep.streams.get(applied) or ep.streams.get(commanded)
+
+
+def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
+          image_size: tuple[int, int] | None = None, tactile: bool = True) -> Aligned:
+    sides = _sides(ep)
+    if not sides:
+        raise ExportError(f"{ep.path.name}: no joint states recorded")
+    states = [ep.streams[keys.joint_state(s)] for s in sides]
+    t = grid(states, rate_hz)
+    state_cols, state_names = [], []
+    action_cols, action_names = [], []
+    columns: dict[Side, tuple[slice, slice]] = {}
+    width = 0
+    for side, js in zip(sides, states, strict=True):
+        arm = interp(t, js, js.column("arm_q_rad"))
+        hand = interp(t, js, js.column("hand_q_rad"))
+        columns[side] = slice(width, width + 7), slice(width + 7, width + 7 + hand.shape[1])
+        width += 7 + hand.shape[1]
+        state_cols += [arm, hand]
+        hand_names = HAND_JOINT_NAMES if hand.shape[1] == len(HAND_JOINT_NAMES) else [f"hand{i}" for i in range(hand.shape[1])]
+        state_names += [f"{side}/{n}" for n in (*ARM_JOINT_NAMES, *hand_names)]
+        arm_cmd, hand_cmd = _action_stream(ep, side, "arm"), _action_stream(ep, side, "hand")
+        if arm_cmd is not None:
+            action_cols.append(interp(t, arm_cmd, arm_cmd.column("q_rad")))
+        else:  # no command recorded: the next measured arm position
+            action_cols.append(np.vstack([arm[1:], arm[-1:]]))
+        action_names += [f"{side}/{n}" for n in ARM_JOINT_NAMES]
+        if hand_cmd is not None:
+            action_cols.append(interp(t, hand_cmd, hand_cmd.column("q_active_rad")))
+            action_names += [f"{side}/{n}" for n in HAND_ACTIVE_JOINT_NAMES]
+    out = Aligned(t, np.hstack(state_cols).astype(np.float32), np.hstack(action_cols).astype(np.float32),
+                  state_names, action_names)
+    if images:
+        for _key, stream in sorted(ep.streams.items()):
+            if stream.schema == "bunny.CameraFrame":
+                name = stream.messages[0]["camera"]
+                idx = hold(t, stream)
+                cache: dict[int, np.ndarray] = {}
+                frames = []
+                for i in idx:
+                    if int(i) not in cache:
+                        cache[int(i)] = decode_image(stream.messages[int(i)]["data"], image_size)
+                    frames.append(cache[int(i)])
+                out.images[name] = np.stack(frames)
+    if tactile:
+        _tactile(ep, columns, t, out)
+    return out
+
+
+def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned) -> None:
+    from bunny_services.recorder.foxglove import ArmHandKinematics
+
+    forces, points = [], []
+    for side, js_cols in columns.items():
+        stream = ep.streams.get(keys.tactile(side))
+        if stream is None:
+            continue
+        force = interp(t, stream, stream.column("fsr_counts"))
+        kin = ArmHandKinematics(side)
+        xyz = np.stack([kin.positions(kin.q(s[js_cols[0]].astype(float), s[js_cols[1]].astype(float)), FSR_SITE_NAMES)
+                        for s in out.state])
+        forces.append(force)
+        points.append(xyz)
+    if not forces:
+        return
+    force = np.hstack(forces)
+    impulse = np.vstack([np.zeros((1, force.shape[1])), np.diff(force, axis=0)])
+    xyz = np.concatenate(points, axis=1)
+    flags = np.stack([force > FORCE_THRESHOLD, np.abs(impulse) > IMPULSE_THRESHOLD], axis=-1)
+    out.tactile_force = force.astype(np.float32)
+    out.tactile_impulse = impulse.astype(np.float32)
+    out.tactile_points = np.concatenate([xyz, flags], axis=-1).astype(np.float32)
+
+
+@dataclass
+class ExportReport:
+    output: str
+    episodes: list[dict[str, Any]]
+    steps: int
+
+
+def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, images: bool = True,
+                image_size: tuple[int, int] | None = None, tactile: bool = True,
+                overwrite: bool = False, only_success: bool = False) -> ExportReport:
+    import zarr
+
+    output = Path(output)
+    if output.exists() and not overwrite:
+        raise FileExistsError(f"{output} exists (use --overwrite)")
+    aligned: list[tuple[EpisodeFile, Aligned]] = []
+    for path in paths:
+        ep = read_episode(path)
+        if only_success and ep.success is not True:
+            log.info("skipping %s (success=%s)", path, ep.success)
+            continue
+        aligned.append((ep, align(ep, rate_hz, images=images, image_size=image_size, tactile=tactile)))
+    if not aligned:
+        raise ExportError("no episode to export")
+    first = aligned[0][1]
+    for ep, a in aligned[1:]:
+        if a.state_names != first.state_names or a.action_names != first.action_names:
+            raise ExportError(f"{ep.path.name}: columns differ from {aligned[0][0].path.name}")
+    root = zarr.open_group(str(output), mode="w", zarr_format=2)
+    data, meta = root.create_group("data"), root.create_group("meta")
+
+    def put(name: str, parts: list[np.ndarray], chunks: tuple[int, ...] | None = None) -> None:
+        arr = np.concatenate(parts)
+        data.create_array(name, data=arr, chunks=chunks or (min(len(arr), 1024), *arr.shape[1:]))
+
+    put("stamp_ns", [a.stamp_ns for _, a in aligned])
+    put("state", [a.state for _, a in aligned])
+    put("action", [a.action for _, a in aligned])
+    for cam in first.images:
+        parts = [a.images[cam] for _, a in aligned]
+        put(f"img_{cam}", parts, chunks=(1, *parts[0].shape[1:]))
+    if first.tactile_force is not None:
+        put("tactile_force", [a.tactile_force for _, a in aligned])  # type: ignore[misc]
+        put("tactile_impulse", [a.tactile_impulse for _, a in aligned])  # type: ignore[misc]
+        put("tactile_points", [a.tactile_points for _, a in aligned])  # type: ignore[misc]
+    ends = np.cumsum([len(a.stamp_ns) for _, a in aligned]).astype(np.int64)
+    meta.create_array("episode_ends", data=ends, chunks=(max(1, len(ends)),))
+    episodes = [{"file": ep.path.name, "task": ep.task, "success": ep.success, "steps": len(a.stamp_ns)}
+                for ep, a in aligned]
+    root.attrs.update({
+        "format": "bunny-dataset/1", "rate_hz": rate_hz, "state_names": first.state_names,
+        "action_names": first.action_names, "episodes": episodes,
+        "tactile": {"force_threshold": FORCE_THRESHOLD, "impulse_threshold": IMPULSE_THRESHOLD,
+                    "points_columns": ["x_m", "y_m", "z_m", "force_active", "impulse_active"],
+                    "sites": [f"{s}/{n}" for s in _sides(aligned[0][0])
+                              if keys.tactile(s) in aligned[0][0].streams for n in FSR_SITE_NAMES]},
+    })
+    return ExportReport(str(output), episodes, int(ends[-1]))

@@ -1,0 +1,233 @@
+"""Operator tools: ``bunny record``, ``bunny recover``, ``bunny export``, ``bunny report``.
+
+    bunny record start --task grasp-toy --operator ana --follow   # live status; Ctrl-C stops
+    bunny record mark --success            bunny record stop [--success|--failure]
+    bunny record discard                   bunny record status [--follow]
+    bunny recover recordings/EPISODE.mcap  # after kill -9: a valid file from every completed chunk
+    bunny export recordings/*.mcap --out demos.zarr --rate-hz 10
+    bunny report recordings/*.mcap [--json]
+
+Also ``python -m bunny_services.recorder.tools <record|recover|export|report> ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from bunny import keys
+from bunny.bus import Bus, BusConfig, BusError, Received, RequestError
+from bunny.messages import EpisodeRequest, EpisodeStatus
+
+EPISODE_RPC = keys.rpc("recorder", "episode")
+
+
+# --------------------------------------------------------------------------- record
+def status_line(status: EpisodeStatus, rate_msgs_s: float | None) -> str:
+    if status.state != "recording":
+        return f"idle  {status.detail}  last: {status.path or '-'}"
+    m, s = divmod(status.elapsed_s, 60)
+    rate = "-" if rate_msgs_s is None else f"{rate_msgs_s:,.0f}"
+    mark = "" if status.success is None else f"  success={status.success}"
+    return (f"REC {int(m):02d}:{s:04.1f}  {status.messages:,} msgs  {rate} msg/s  "
+            f"{status.bytes_written / 2**20:.1f} MiB  dropped {status.dropped}{mark}  {status.episode_id}")
+
+
+class StatusFollower:
+    """Prints a live status line from the recorder's periodic EpisodeStatus."""
+
+    def __init__(self, out=sys.stdout) -> None:  # type: ignore[no-untyped-def]
+        self.out = out
+        self._last: tuple[float, int] | None = None
+        self.latest: EpisodeStatus | None = None
+        self._tty = bool(getattr(out, "isatty", lambda: False)())
+
+    def __call__(self, r: Received[EpisodeStatus]) -> None:
+        st, now = r.msg, time.monotonic()
+        rate = None
+        if self._last is not None and now > self._last[0] and st.messages >= self._last[1]:
+            rate = (st.messages - self._last[1]) / (now - self._last[0])
+        self._last = (now, st.messages)
+        self.latest = st
+        line = status_line(st, rate)
+        if self._tty:
+            self.out.write("\r\x1b[2K" + line)
+        else:
+            self.out.write(line + "\n")
+        self.out.flush()
+
+
+def _request(bus: Bus, req: EpisodeRequest, timeout_s: float) -> EpisodeStatus:
+    return bus.request(EPISODE_RPC, req, EpisodeStatus, timeout_s=timeout_s)
+
+
+def record_cli(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bunny record", description="Control the recorder's episodes")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the recorder's reply")
+    sub = p.add_subparsers(dest="action", required=True)
+    start = sub.add_parser("start", help="start an episode")
+    start.add_argument("--task", required=True)
+    start.add_argument("--operator", default="")
+    start.add_argument("--notes", default="")
+    start.add_argument("--follow", action="store_true", help="show the live status; Ctrl-C stops the episode")
+    start.add_argument("--duration-s", type=float, help="stop the episode after this long")
+    for name in ("stop", "mark"):
+        sp = sub.add_parser(name, help=f"{name} the episode" if name == "stop" else "mark success or failure")
+        g = sp.add_mutually_exclusive_group(required=name == "mark")
+        g.add_argument("--success", dest="success", action="store_true", default=None)
+        g.add_argument("--failure", dest="success", action="store_false")
+        sp.add_argument("--notes", default="")
+    sub.add_parser("discard", help="stop and delete the episode in progress")
+    st = sub.add_parser("status", help="the recorder's state")
+    st.add_argument("--follow", action="store_true", help="live status line until Ctrl-C")
+    args = p.parse_args(argv)
+    config = BusConfig(connect=args.connect or ["tcp/127.0.0.1:7447"])
+    try:
+        bus = Bus.open(config, "bunny-record")
+    except BusError as exc:
+        print(f"bunny record: {exc}", file=sys.stderr)
+        return 2
+    with bus:
+        try:
+            if args.action == "status" and not args.follow:  # the periodic status topic
+                return _print_one_status(bus, args.timeout_s)
+            if args.action == "status":
+                return _follow(bus, None, None)
+            req = EpisodeRequest(action=args.action, task=getattr(args, "task", ""),
+                                 operator=getattr(args, "operator", ""),
+                                 success=getattr(args, "success", None), notes=getattr(args, "notes", ""))
+            status = _request(bus, req, args.timeout_s)
+            print(status_line(status, None) if status.state == "recording" else f"{status.detail}: {status.path}")
+            ok = _accepted(args.action, status)
+            if ok and args.action == "start" and (args.follow or args.duration_s):
+                return _follow(bus, args.duration_s, args.timeout_s)
+            return 0 if ok else 1
+        except RequestError as exc:
+            print(f"bunny record: {exc}", file=sys.stderr)
+            return 1
+
+
+def _accepted(action: str, status: EpisodeStatus) -> bool:
+    if action == "start":
+        return status.state == "recording" and status.detail == "recording"
+    if action == "mark":
+        return status.detail.startswith("marked")
+    return status.detail.startswith(("saved", "discarded"))
+
+
+def _print_one_status(bus: Bus, timeout_s: float) -> int:
+    got = threading.Event()
+    follower = StatusFollower()
+    bus.subscribe(keys.RECORDER_STATUS, EpisodeStatus, lambda r: (follower(r), got.set()))
+    if not got.wait(timeout_s):
+        print("bunny record: no status from the recorder (is it running?)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _follow(bus: Bus, duration_s: float | None, stop_timeout_s: float | None) -> int:
+    """Live status until Ctrl-C (or ``duration_s``); with ``stop_timeout_s``, then stop the episode."""
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        bus.subscribe(keys.RECORDER_STATUS, EpisodeStatus, StatusFollower())
+        stop.wait(duration_s)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    print()
+    if stop_timeout_s is None:
+        return 0
+    status = _request(bus, EpisodeRequest(action="stop"), stop_timeout_s)
+    print(f"{status.detail}: {status.path} ({status.messages:,} messages, {status.dropped} dropped)")
+    return 0 if _accepted("stop", status) else 1
+
+
+# --------------------------------------------------------------------------- recover
+def recover_cli(argv: Sequence[str] | None = None) -> int:
+    from bunny_services.recorder.recover import default_output, recover
+
+    p = argparse.ArgumentParser(prog="bunny recover", description="Rebuild a valid MCAP file from a cut-short episode")
+    p.add_argument("file", type=Path)
+    p.add_argument("--output", "-o", type=Path, help="default: FILE.recovered.mcap")
+    p.add_argument("--in-place", action="store_true", help="replace FILE (the original is kept as FILE.broken)")
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        out = args.output or default_output(args.file)
+        report = recover(args.file, out, overwrite=args.overwrite)
+    except (OSError, ValueError) as exc:
+        print(f"bunny recover: {exc}", file=sys.stderr)
+        return 1
+    if args.in_place:
+        args.file.rename(args.file.with_name(args.file.name + ".broken"))
+        Path(report.output).rename(args.file)
+        report.output = str(args.file)
+    state = "complete (nothing lost)" if report.complete else f"cut short ({report.stopped_at})"
+    print(f"{report.output}: {report.messages} messages on {report.channels} channels; source {state}")
+    return 0
+
+
+# --------------------------------------------------------------------------- export
+def export_cli(argv: Sequence[str] | None = None) -> int:
+    from bunny_services.recorder.export import ExportError, export_zarr
+
+    p = argparse.ArgumentParser(prog="bunny export", description="Episodes -> a zarr training dataset (Diffusion Policy / DP3 layout)")
+    p.add_argument("files", nargs="+", type=Path)
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--rate-hz", type=float, default=10.0, help="export rate (the paper: 10 Hz)")
+    p.add_argument("--no-images", action="store_true")
+    p.add_argument("--image-size", metavar="WxH", help="resize images, e.g. 320x240")
+    p.add_argument("--no-tactile", action="store_true")
+    p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    size = tuple(int(v) for v in args.image_size.lower().split("x")) if args.image_size else None
+    try:
+        rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, images=not args.no_images,
+                          image_size=size, tactile=not args.no_tactile,  # type: ignore[arg-type]
+                          overwrite=args.overwrite, only_success=args.only_success)
+    except (ExportError, OSError) as exc:
+        print(f"bunny export: {exc}", file=sys.stderr)
+        return 1
+    print(f"{rep.output}: {len(rep.episodes)} episodes, {rep.steps} steps at {args.rate_hz:g} Hz")
+    return 0
+
+
+# --------------------------------------------------------------------------- report
+def report_cli(argv: Sequence[str] | None = None) -> int:
+    from bunny_services.recorder.export import ExportError
+    from bunny_services.recorder.report import report, to_json
+
+    p = argparse.ArgumentParser(prog="bunny report", description="Table 3 metrics per episode and task, tracking latency")
+    p.add_argument("files", nargs="+", type=Path)
+    p.add_argument("--rate-hz", type=float, default=10.0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        result = report(args.files, args.rate_hz)
+    except (ExportError, OSError) as exc:
+        print(f"bunny report: {exc}", file=sys.stderr)
+        return 1
+    print(to_json(result) if args.json else result["text"])
+    return 0
+
+
+COMMANDS = {"record": record_cli, "recover": recover_cli, "export": export_cli, "report": report_cli}
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] not in COMMANDS:
+        print(f"usage: python -m bunny_services.recorder.tools {{{','.join(COMMANDS)}}} ...", file=sys.stderr)
+        return 2
+    return COMMANDS[args[0]](args[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,1 @@
+"""robot-driver: the only service that moves a robot (MuJoCo simulation or xArm7 + Ability hands)."""

@@ -1,0 +1,1 @@
+"""Robot backends, registered by name (see base.py)."""

@@ -1,0 +1,277 @@
+"""MuJoCo backend (the default): two xArm7 + Ability hands, a table with objects, touch sensors.
+
+Physics runs in its own thread at the model's timestep (2 ms: 500 Hz) paced by the wall clock
+(``sim.realtime``), or on demand through :meth:`MujocoSim.advance` (tests, benchmarks).
+Position actuators hold the targets; the four-bar PIP coupling is the model's joint equality.
+Touch sensors (MuJoCo ``<touch>``, normal force in N at each FSR site) become 12-bit counts
+(:mod:`..touch`). Optional cameras render offscreen in a thread of their own.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+from bunny.messages import Side
+from bunny.robots import (
+    ARM_JOINT_NAMES,
+    FSR_SITE_NAMES,
+    HAND_ACTIVE_JOINT_NAMES,
+    HAND_JOINT_NAMES,
+    scene_names,
+)
+
+from .. import scene as scn
+from ..config import RobotDriverConfig, SimConfig
+from ..safety import JointLimits
+from ..touch import FsrModel, FsrParams
+from .base import Driver, DriverError, SideLimits, SideState, SideTargets, register
+
+log = logging.getLogger("bunny.robot-driver.sim")
+
+#: on_frame(camera, stamp_ns, jpeg, width_px, height_px)
+FrameSink = Callable[[str, int, bytes, int, int], None]
+
+
+class _SideIndex:
+    """Addresses of one side's joints, actuators and sensors in the compiled scene."""
+
+    def __init__(self, model: mujoco.MjModel, side: Side) -> None:
+        def joints(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+            js = [model.joint(n) for n in scene_names(side, names)]
+            return (np.array([j.qposadr[0] for j in js]), np.array([j.dofadr[0] for j in js]))
+
+        self.arm_qpos, self.arm_dof = joints(ARM_JOINT_NAMES)
+        self.hand_qpos, self.hand_dof = joints(HAND_JOINT_NAMES)
+        self.arm_ctrl = np.array([model.actuator(n).id for n in scene_names(side, ARM_JOINT_NAMES)])
+        self.hand_ctrl = np.array([model.actuator(n).id for n in scene_names(side, HAND_ACTIVE_JOINT_NAMES)])
+        self.arm_range = np.array([model.joint(n).range for n in scene_names(side, ARM_JOINT_NAMES)])
+        self.hand_range = np.array([model.joint(n).range for n in scene_names(side, HAND_ACTIVE_JOINT_NAMES)])
+        sensors = [model.sensor(n) for n in scene_names(side, FSR_SITE_NAMES)]
+        if any(s.type[0] != mujoco.mjtSensor.mjSENS_TOUCH for s in sensors):
+            raise DriverError("FSR sensors of the scene are not touch sensors")
+        self.fsr_adr = np.array([s.adr[0] for s in sensors])
+
+
+class MujocoSim(Driver):
+    can_reset = True
+
+    def __init__(self, config: RobotDriverConfig, *, on_frame: FrameSink | None = None) -> None:
+        self.config = config
+        self.sim: SimConfig = config.sim
+        self.on_frame = on_frame
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._fsr: dict[Side, FsrModel] = {}
+        self._fsr_time_s = 0.0
+        self._idx: dict[Side, _SideIndex] = {}
+        # pacing statistics (physics thread)
+        self.steps = 0
+        self.dropped_steps = 0
+        self._wall_t0: float | None = None
+        self._sim_t0 = 0.0
+        self.camera_error: str | None = None
+        self.frames_rendered = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def connect(self) -> None:
+        self.model = scn.build_scene()
+        self.data = mujoco.MjData(self.model)
+        self._idx = {s: _SideIndex(self.model, s) for s in ("left", "right")}
+        t = self.sim.touch
+        self._fsr = {s: FsrModel(FsrParams(t.counts_per_newton, t.bias_counts_max, t.drift_counts_per_sqrt_s,
+                                           t.noise_counts, t.seed + i), n=len(FSR_SITE_NAMES))
+                     for i, s in enumerate(("left", "right"))}
+        self.reset(self.sim.object_seed)
+        self._stop.clear()
+        if self.sim.realtime:
+            self._spawn(self._physics_loop, "sim-physics")
+        if self.sim.cameras.enabled:
+            self._spawn(self._camera_loop, "sim-cameras")
+        if self.sim.viewer is True or (self.sim.viewer == "auto" and os.environ.get("DISPLAY")):
+            self._spawn(self._viewer_loop, "sim-viewer")
+
+    def disconnect(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+
+    def _spawn(self, target: Callable[[], None], name: str) -> None:
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    # ------------------------------------------------------------------ the interface
+    def limits(self) -> dict[Side, SideLimits]:
+        s = self.config.safety
+        out = {}
+        for side in self.config.sides:
+            i = self._idx[side]
+            out[side] = SideLimits(
+                JointLimits(i.arm_range[:, 0].copy(), i.arm_range[:, 1].copy(), np.array(s.arm_v_max_rad_s)),
+                JointLimits(i.hand_range[:, 0].copy(), i.hand_range[:, 1].copy(), np.array(s.hand_v_max_rad_s)),
+            )
+        return out
+
+    def read_state(self) -> dict[Side, SideState]:
+        _, d = self._md()
+        with self.lock:
+            sim_t = float(d.time)
+            qpos, qvel = d.qpos.copy(), d.qvel.copy()
+            qfrc = d.qfrc_actuator.copy()  # actuator torque per dof (Nm)
+            sens = d.sensordata.copy()
+        dt = max(0.0, sim_t - self._fsr_time_s)
+        self._fsr_time_s = sim_t
+        out = {}
+        for side in self.config.sides:
+            i = self._idx[side]
+            out[side] = SideState(
+                arm_q_rad=qpos[i.arm_qpos], arm_dq_rad_s=qvel[i.arm_dof], arm_effort_nm=qfrc[i.arm_dof],
+                hand_q_rad=qpos[i.hand_qpos], hand_dq_rad_s=qvel[i.hand_dof], hand_effort=qfrc[i.hand_dof],
+                fsr_counts=self._fsr[side].counts(sens[i.fsr_adr], dt),
+            )
+        return out
+
+    def apply(self, targets: dict[Side, SideTargets]) -> None:
+        _, d = self._md()
+        with self.lock:
+            for side, t in targets.items():
+                i = self._idx[side]
+                d.ctrl[i.arm_ctrl] = t.arm_q_rad
+                d.ctrl[i.hand_ctrl] = t.hand_q_rad
+
+    def stop(self) -> None:
+        """Hold every joint where it is (both sides, whatever the config's sides)."""
+        _, d = self._md()
+        with self.lock:
+            for i in self._idx.values():
+                d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
+                d.ctrl[i.hand_ctrl] = np.clip(d.qpos[i.hand_qpos][_ACTIVE_IN_FULL], i.hand_range[:, 0], i.hand_range[:, 1])
+
+    def reset(self, seed: int | None) -> None:
+        """Robots to the home pose (hands open), objects placed from ``seed`` (None: nominal)."""
+        m, d = self._md()
+        with self.lock:
+            mujoco.mj_resetData(m, d)
+            home = np.array(self.sim.home_q_rad)
+            for i in self._idx.values():
+                d.qpos[i.arm_qpos] = np.clip(home, i.arm_range[:, 0], i.arm_range[:, 1])
+                d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
+                d.ctrl[i.hand_ctrl] = np.clip(0.0, i.hand_range[:, 0], i.hand_range[:, 1])
+            scn.place_objects(m, d, scn.object_poses(seed))
+            mujoco.mj_forward(m, d)
+            self._fsr_time_s = 0.0
+            self._sim_t0, self._wall_t0 = 0.0, None  # re-anchor real-time pacing
+
+    def gauges(self) -> dict[str, float]:
+        g = {"sim/steps": float(self.steps), "sim/dropped_steps": float(self.dropped_steps),
+             "sim/realtime_factor": self.realtime_factor()}
+        if self.sim.cameras.enabled:
+            g["sim/frames_rendered"] = float(self.frames_rendered)
+        return g
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, duration_s: float) -> None:
+        """Step the physics for ``duration_s`` of simulated time now (on-demand mode)."""
+        m, d = self._md()
+        n = max(1, round(duration_s / m.opt.timestep))
+        with self.lock:
+            for _ in range(n):
+                mujoco.mj_step(m, d)
+        self.steps += n
+
+    @property
+    def time_s(self) -> float:
+        return float(self._md()[1].time)
+
+    def realtime_factor(self) -> float:
+        """Simulated time / wall time since the last (re)anchor of the physics thread."""
+        if self._wall_t0 is None:
+            return 0.0
+        wall = time.monotonic() - self._wall_t0
+        return (self.time_s - self._sim_t0) / wall if wall > 0 else 0.0
+
+    def _physics_loop(self) -> None:
+        m, d = self._md()
+        dt = m.opt.timestep
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._wall_t0 is None:
+                self._wall_t0, self._sim_t0 = now, float(d.time)
+            due = self._sim_t0 + (now - self._wall_t0) - float(d.time)  # seconds behind the clock
+            n = int(due / dt)
+            if n > self.sim.max_catchup_steps:  # stalled (debugger, overloaded machine): drop time
+                self.dropped_steps += n - self.sim.max_catchup_steps
+                self._sim_t0 -= (n - self.sim.max_catchup_steps) * dt
+                n = self.sim.max_catchup_steps
+            if n > 0:
+                with self.lock:
+                    for _ in range(n):
+                        mujoco.mj_step(m, d)
+                self.steps += n
+            # sleep to the next step's due time
+            ahead = float(d.time) + dt - (self._sim_t0 + (time.monotonic() - self._wall_t0))
+            if ahead > 0:
+                self._stop.wait(ahead)
+
+    def _camera_loop(self) -> None:
+        from ..camera import CameraRenderer, RenderError, encode_jpeg
+
+        c = self.sim.cameras
+        m, d = self._md()
+        try:
+            renderer = CameraRenderer(m, c.width_px, c.height_px, c.gl)
+        except RenderError as exc:
+            self.camera_error = str(exc)
+            log.error("cameras disabled: %s", exc)
+            return
+        try:
+            period = 1.0 / c.rate_hz
+            next_t = time.monotonic()
+            while not self._stop.wait(max(0.0, next_t - time.monotonic())):
+                next_t += period
+                for name in c.names:
+                    with self.lock:
+                        renderer.update(d, name)
+                        stamp_ns = time.time_ns()
+                    jpeg = encode_jpeg(renderer.render(), c.jpeg_quality)
+                    self.frames_rendered += 1
+                    if self.on_frame is not None:
+                        self.on_frame(name, stamp_ns, jpeg, c.width_px, c.height_px)
+        finally:
+            renderer.close()
+
+    def _viewer_loop(self) -> None:
+        try:
+            import mujoco.viewer
+
+            m, d = self._md()
+            with mujoco.viewer.launch_passive(m, d) as viewer:
+                while viewer.is_running() and not self._stop.wait(1 / 60):
+                    with self.lock:
+                        viewer.sync()
+        except Exception as exc:  # no display after all: stay headless
+            log.warning("viewer unavailable: %s", exc)
+
+    def _md(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        if self.model is None or self.data is None:
+            raise DriverError("simulation not connected")
+        return self.model, self.data
+
+
+_ACTIVE_IN_FULL = np.array([HAND_JOINT_NAMES.index(n) for n in HAND_ACTIVE_JOINT_NAMES])
+
+
+@register("mujoco")
+def _make(config: RobotDriverConfig) -> Driver:
+    return MujocoSim(config)

@@ -1,0 +1,181 @@
+"""Safety between the commands we receive and what reaches the motors (pure logic, no bus).
+
+Every backend's targets pass through one :class:`JointGuard` per joint group (arm, hand) and side:
+
+* **validation**: wrong shape, NaN or inf -> rejected and counted, the previous target stays;
+* **watchdog**: no fresh command for ``timeout_s`` -> hold the last applied target (no drift,
+  no extrapolation); when commands come back the target *ramps* to them at the velocity cap;
+* **velocity clamp**: the applied target moves at most ``v_max_rad_s * dt`` per tick, per joint;
+* **joint-limit clamp**: the applied target stays inside the model's range (minus a margin);
+* **soft start**: after connect (and after an emergency stop is released) the target starts at
+  the *measured* position and moves at ``soft_start_scale * v_max`` until it has reached the
+  commanded pose once;
+* **emergency stop**: hold the measured position, ignore commands until released.
+
+Time is passed in (``now_s``, any monotonic clock), so tests drive it exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+Mode = Literal["idle", "soft_start", "tracking", "holding", "estopped"]
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Position range and velocity cap of a joint group, one entry per joint."""
+
+    lower_rad: np.ndarray
+    upper_rad: np.ndarray
+    v_max_rad_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = self.lower_rad.shape
+        if self.upper_rad.shape != n or self.v_max_rad_s.shape != n or len(n) != 1:
+            raise ValueError("limits need three vectors of one length")
+        if np.any(self.upper_rad < self.lower_rad) or np.any(self.v_max_rad_s <= 0):
+            raise ValueError("need lower <= upper and v_max > 0")
+
+    @property
+    def n(self) -> int:
+        return int(self.lower_rad.shape[0])
+
+    def shrunk(self, margin_rad: float) -> JointLimits:
+        """The range ``margin_rad`` inside each end (never past the middle)."""
+        mid = 0.5 * (self.lower_rad + self.upper_rad)
+        return JointLimits(np.minimum(self.lower_rad + margin_rad, mid),
+                           np.maximum(self.upper_rad - margin_rad, mid), self.v_max_rad_s)
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    timeout_s: float = 0.1
+    soft_start_scale: float = 1.0 / 3.0
+    soft_start_tolerance_rad: float = 0.01
+
+
+@dataclass
+class JointGuard:
+    """Turns a stream of (possibly bad, late or missing) targets into safe applied targets."""
+
+    limits: JointLimits
+    config: GuardConfig = field(default_factory=GuardConfig)
+    mode: Mode = "idle"
+    applied_rad: np.ndarray | None = None
+    rejected: dict[str, int] = field(default_factory=dict)
+    _target_rad: np.ndarray | None = None
+    _target_at_s: float = -np.inf
+
+    # -- inputs
+    def start(self, measured_rad: np.ndarray) -> None:
+        """(Re)start from the measured position: hold it until a command comes, then soft start."""
+        self.applied_rad = self.limits_clip(np.asarray(measured_rad, dtype=np.float64).copy())
+        self._target_rad = None
+        self._target_at_s = -np.inf
+        self.mode = "idle"
+
+    def command(self, q_rad: np.ndarray, now_s: float) -> str | None:
+        """Offer a new target received at ``now_s``. None if taken, else why not (also counted)."""
+        q = np.asarray(q_rad, dtype=np.float64)
+        if q.shape != (self.limits.n,):
+            return self._reject("shape")
+        if not np.all(np.isfinite(q)):
+            return self._reject("not_finite")
+        if self.mode == "estopped":
+            return self._reject("estopped")
+        self._target_rad = q.copy()
+        self._target_at_s = now_s
+        return None
+
+    def estop(self, measured_rad: np.ndarray) -> None:
+        """Hold the measured position and ignore commands until :meth:`release`."""
+        self.applied_rad = self.limits_clip(np.asarray(measured_rad, dtype=np.float64).copy())
+        self._target_rad = None
+        self.mode = "estopped"
+
+    def release(self, measured_rad: np.ndarray) -> None:
+        """Leave an emergency stop: soft start again from where the joints are."""
+        self.start(measured_rad)
+
+    # -- the tick
+    def step(self, now_s: float, dt_s: float) -> np.ndarray:
+        """The next applied target (call once per control tick, ``dt_s`` since the last)."""
+        if self.applied_rad is None:
+            raise RuntimeError("JointGuard.start() was never called")
+        if self.mode == "estopped":
+            return self.applied_rad.copy()
+        fresh = self._target_rad is not None and now_s - self._target_at_s <= self.config.timeout_s
+        if not fresh:
+            if self.mode in ("soft_start", "tracking"):
+                self.mode = "holding"
+            return self.applied_rad.copy()  # hold: nothing moves without a fresh command
+        if self.mode == "idle":
+            self.mode = "soft_start"
+        elif self.mode == "holding":
+            self.mode = "tracking"  # the velocity clamp below is the ramp back
+        assert self._target_rad is not None
+        target = self.limits_clip(self._target_rad)
+        scale = self.config.soft_start_scale if self.mode == "soft_start" else 1.0
+        max_step = self.limits.v_max_rad_s * scale * max(dt_s, 0.0)
+        delta = np.clip(target - self.applied_rad, -max_step, max_step)
+        self.applied_rad = self.limits_clip(self.applied_rad + delta)
+        if self.mode == "soft_start" and np.all(np.abs(target - self.applied_rad) <= self.config.soft_start_tolerance_rad):
+            self.mode = "tracking"
+        return self.applied_rad.copy()
+
+    # -- helpers
+    def limits_clip(self, q_rad: np.ndarray) -> np.ndarray:
+        return np.clip(q_rad, self.limits.lower_rad, self.limits.upper_rad)
+
+    def _reject(self, reason: str) -> str:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        return reason
+
+
+@dataclass
+class SideGuards:
+    arm: JointGuard
+    hand: JointGuard
+
+
+class SafetyController:
+    """The guards of every side, ticked together (what the service's control loop runs).
+
+    ``measured`` arguments map side -> (arm_q_rad (7,), hand_active_q_rad (6,)).
+    """
+
+    def __init__(self, limits: dict[str, tuple[JointLimits, JointLimits]], config: GuardConfig) -> None:
+        self.sides = {s: SideGuards(JointGuard(a, config), JointGuard(h, config)) for s, (a, h) in limits.items()}
+        self.estopped = False
+
+    def start(self, measured: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        for side, g in self.sides.items():
+            g.arm.start(measured[side][0])
+            g.hand.start(measured[side][1])
+        self.estopped = False
+
+    def estop(self, measured: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        for side, g in self.sides.items():
+            g.arm.estop(measured[side][0])
+            g.hand.estop(measured[side][1])
+        self.estopped = True
+
+    def release(self, measured: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        self.start(measured)
+
+    def tick(self, now_s: float, dt_s: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Applied (arm, hand) targets of every side for this tick."""
+        return {s: (g.arm.step(now_s, dt_s), g.hand.step(now_s, dt_s)) for s, g in self.sides.items()}
+
+    def rejected(self) -> dict[str, int]:
+        """Counts of rejected commands, ``<side>/<arm|hand>/<reason>``."""
+        out = {}
+        for side, g in self.sides.items():
+            for part, guard in (("arm", g.arm), ("hand", g.hand)):
+                for reason, n in guard.rejected.items():
+                    out[f"{side}/{part}/{reason}"] = n
+        return out

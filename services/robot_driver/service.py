@@ -1,0 +1,217 @@
+"""Wiring: commands from the bus through the safety layer to the backend; states, touch and
+applied commands back onto the bus; reset and emergency stop as requests."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from bunny import keys
+from bunny.bus import DATA, Latest, Publisher, Received
+from bunny.logs import RateLimiter
+from bunny.loop import RateLoop
+from bunny.messages import (
+    SIDES,
+    ArmJointCommand,
+    CameraFrame,
+    CommandReply,
+    EmergencyStopRequest,
+    HandJointCommand,
+    JointState,
+    ResetRequest,
+    Side,
+    TactileFrame,
+)
+from bunny.service import Service, main
+from bunny_services.robot_driver.config import RobotDriverConfig
+from bunny_services.robot_driver.drivers import base as drivers
+from bunny_services.robot_driver.drivers.base import (
+    Driver,
+    SideState,
+    SideTargets,
+    hand_full_from_active,
+)
+from bunny_services.robot_driver.safety import GuardConfig, SafetyController
+
+Measured = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+def measured(states: dict[Side, SideState]) -> Measured:
+    return {s: (st.arm_q_rad, st.hand_active_q_rad) for s, st in states.items()}
+
+
+class RobotDriver(Service[RobotDriverConfig]):
+    """Applies arm and hand joint commands safely (MuJoCo or hardware); publishes joint states and touch."""
+
+    name = "robot-driver"
+    config_model = RobotDriverConfig
+
+    def start(self) -> None:
+        cfg = self.config
+        self._lock = threading.Lock()  # the control loop and the request handlers share driver + safety
+        self._limiter = RateLimiter(period_s=1.0)
+        self.driver: Driver = drivers.create(cfg.backend, cfg)
+        self.sides: tuple[Side, ...] = tuple(s for s in SIDES if s in cfg.sides)
+        self._camera_pubs: dict[str, Publisher[CameraFrame]] = {}
+        self._camera_seq = 0
+        if cfg.backend == "mujoco" and cfg.sim.cameras.enabled:
+            self._camera_pubs = {n: self.bus.publisher(keys.camera(n), CameraFrame, qos=DATA)
+                                 for n in cfg.sim.cameras.names}
+            self.driver.on_frame = self._on_frame  # type: ignore[attr-defined]
+        self.driver.connect()
+        self._connected = True
+        margin = cfg.safety.limit_margin_rad
+        limits = {s: (lim.arm.shrunk(margin), lim.hand.shrunk(margin)) for s, lim in self.driver.limits().items()}
+        s = cfg.safety
+        self.safety = SafetyController(limits, GuardConfig(s.command_timeout_s, s.soft_start_scale,
+                                                           s.soft_start_tolerance_rad))
+        self.safety.start(measured(self.driver.read_state()))
+        self._arm_in: dict[Side, Latest[ArmJointCommand]] = {}
+        self._hand_in: dict[Side, Latest[HandJointCommand]] = {}
+        self._seen: dict[str, Received[object] | None] = {}
+        self._source_seq: dict[str, int] = {}
+        self._pub_state: dict[Side, Publisher[JointState]] = {}
+        self._pub_arm: dict[Side, Publisher[ArmJointCommand]] = {}
+        self._pub_hand: dict[Side, Publisher[HandJointCommand]] = {}
+        self._pub_touch: dict[Side, Publisher[TactileFrame]] = {}
+        for side in self.sides:
+            self._arm_in[side] = self.bus.latest(keys.arm_command(side), ArmJointCommand)
+            self._hand_in[side] = self.bus.latest(keys.hand_command(side), HandJointCommand)
+            self._pub_state[side] = self.bus.publisher(keys.joint_state(side), JointState, qos=DATA)
+            self._pub_arm[side] = self.bus.publisher(keys.applied_arm_command(side), ArmJointCommand, qos=DATA)
+            self._pub_hand[side] = self.bus.publisher(keys.applied_hand_command(side), HandJointCommand, qos=DATA)
+            self._pub_touch[side] = self.bus.publisher(keys.tactile(side), TactileFrame, qos=DATA)
+        self._seq = {"state": 0, "touch": 0}
+        self.bus.serve(keys.rpc(self.name, "reset"), ResetRequest, self._on_reset)
+        self.bus.serve(keys.rpc(self.name, "estop"), EmergencyStopRequest, self._on_estop)
+
+    # ------------------------------------------------------------------ the control loop
+    def run(self, stop: threading.Event) -> None:
+        cfg = self.config
+        loop = RateLoop(cfg.control_hz)
+        self.loops["control"] = loop
+        state_every = max(1, round(cfg.control_hz / cfg.state_hz))
+        touch_every = max(1, round(cfg.control_hz / cfg.tactile_hz))
+        tick, last_s = 0, None
+        try:
+            while loop.wait(stop):
+                now_s = time.monotonic()
+                dt_s = 1.0 / cfg.control_hz if last_s is None else now_s - last_s
+                last_s = now_s
+                with self._lock:
+                    self._take_commands(now_s)
+                    applied = self.safety.tick(now_s, dt_s)
+                    self.driver.apply({s: SideTargets(*applied[s]) for s in self.sides})
+                    publish_state, publish_touch = tick % state_every == 0, tick % touch_every == 0
+                    states = self.driver.read_state() if (publish_state or publish_touch) else None
+                if states is not None:
+                    self._publish(states, applied, publish_state, publish_touch)
+                tick += 1
+        finally:
+            self._emergency_stop("service stopping")
+
+    def _take_commands(self, now_s: float) -> None:
+        for side in self.sides:
+            for part, latest, guard in (("arm", self._arm_in[side], self.safety.sides[side].arm),
+                                        ("hand", self._hand_in[side], self.safety.sides[side].hand)):
+                received = latest.get()
+                key = f"{side}/{part}"
+                if received is None or received is self._seen.get(key):
+                    continue
+                self._seen[key] = received
+                msg = received.msg
+                q = msg.q_rad if isinstance(msg, ArmJointCommand) else msg.q_active_rad
+                age_s = max(0.0, (time.time_ns() - received.received_ns) * 1e-9)
+                reason = "side_mismatch" if msg.side != side else guard.command(q, now_s - age_s)
+                if reason is not None:
+                    self._rejected(key, reason)
+                else:
+                    self._source_seq[key] = msg.source_seq
+
+    def _rejected(self, key: str, reason: str) -> None:
+        name = f"rejected/{key}/{reason}"
+        self.counters.inc(name)
+        ok, suppressed = self._limiter.allow(name)
+        if ok and reason != "estopped":
+            self.log.warning("command rejected: %s (%s), %d more suppressed", key, reason, suppressed)
+
+    def _publish(self, states: dict[Side, SideState], applied: Measured, state: bool, touch: bool) -> None:
+        stamp_ns = time.time_ns()
+        for side in self.sides:
+            st = states[side]
+            if state:
+                self._pub_state[side].put(JointState(
+                    side=side, stamp_ns=stamp_ns, seq=self._seq["state"],
+                    arm_q_rad=st.arm_q_rad, arm_dq_rad_s=st.arm_dq_rad_s, arm_effort_nm=st.arm_effort_nm,
+                    hand_q_rad=st.hand_q_rad, hand_dq_rad_s=st.hand_dq_rad_s, hand_effort=st.hand_effort))
+                arm_q, hand_q = applied[side]
+                self._pub_arm[side].put(ArmJointCommand(side=side, stamp_ns=stamp_ns, q_rad=arm_q,
+                                                        source_seq=self._source_seq.get(f"{side}/arm", -1)))
+                self._pub_hand[side].put(HandJointCommand(side=side, stamp_ns=stamp_ns, q_active_rad=hand_q,
+                                                          q_full_rad=hand_full_from_active(hand_q),
+                                                          source_seq=self._source_seq.get(f"{side}/hand", -1)))
+            if touch and st.fsr_counts is not None:
+                self._pub_touch[side].put(TactileFrame(side=side, stamp_ns=stamp_ns, seq=self._seq["touch"],
+                                                       fsr_counts=st.fsr_counts))
+        if state:
+            self._seq["state"] += 1
+        if touch:
+            self._seq["touch"] += 1
+        ok = all(states[s].hand_ok for s in self.sides) and not self.safety.estopped
+        self.state = "running" if ok else "degraded"
+
+    # ------------------------------------------------------------------ requests
+    def _on_estop(self, req: EmergencyStopRequest) -> CommandReply:
+        if req.release:
+            with self._lock:
+                self.driver.release()
+                self.safety.release(measured(self.driver.read_state()))
+            self.log.warning("emergency stop released: %s", req.reason)
+            self.counters.inc("estop/released")
+            return CommandReply(ok=True, detail="released: soft start to the next command")
+        self._emergency_stop(req.reason)
+        return CommandReply(ok=True, detail="stopped: holding; send release=true to resume")
+
+    def _emergency_stop(self, reason: str) -> None:
+        if not getattr(self, "_connected", False):
+            return
+        with self._lock:
+            self.driver.stop()
+            self.safety.estop(measured(self.driver.read_state()))
+        self.counters.inc("estop")
+        self.state = "degraded"
+        self.log.warning("emergency stop: %s", reason)
+
+    def _on_reset(self, req: ResetRequest) -> CommandReply:
+        if not self.driver.can_reset:
+            return CommandReply(ok=False, detail=f"backend {self.config.backend} cannot reset (simulation only)")
+        with self._lock:
+            self.driver.reset(req.seed)
+            m = measured(self.driver.read_state())
+            self.safety.estop(m) if self.safety.estopped else self.safety.start(m)
+        self.counters.inc("reset")
+        return CommandReply(ok=True, detail=f"reset, objects from seed {req.seed}")
+
+    def _on_frame(self, camera: str, stamp_ns: int, jpeg: bytes, width_px: int, height_px: int) -> None:
+        self._camera_pubs[camera].put(CameraFrame(camera=camera, stamp_ns=stamp_ns, seq=self._camera_seq,
+                                                  encoding="jpeg", width_px=width_px, height_px=height_px, data=jpeg))
+        self._camera_seq += 1
+
+    # ------------------------------------------------------------------ health
+    def gauges(self) -> dict[str, float]:
+        g = dict(self.driver.gauges())
+        g["estopped"] = float(self.safety.estopped)
+        for side, guards in self.safety.sides.items():
+            g[f"{side}/arm/holding"] = float(guards.arm.mode in ("holding", "idle", "estopped"))
+        return g
+
+    def close(self) -> None:
+        if getattr(self, "_connected", False):
+            self._connected = False
+            self.driver.disconnect()
+
+
+def cli(argv: list[str] | None = None) -> int:
+    return main(RobotDriver, argv)

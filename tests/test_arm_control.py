@@ -1,0 +1,471 @@
+"""arm-control logic: kinematics, objective, solvers, safety filter, init modes, clutch, filtering."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, load_pinocchio
+from bunny_services.arm_control.config import ArmControlConfig, Teleop
+from bunny_services.arm_control.controller import ArmController, arm_models, rotation_angle
+from bunny_services.arm_control.kinematics import ArmKinematics, load_arm_model
+from bunny_services.arm_control.teleop import TeleopMapper, WristFilter, yaw_frame
+
+DT = 1 / 90
+
+
+def fast_config(**over: object) -> ArmControlConfig:
+    """The default objective with the SX (not compiled) Gauss-Newton solver: builds in ~0.1 s."""
+    data: dict = {"solver": {"codegen": False}}
+    data.update(over)
+    return ArmControlConfig.model_validate(data)
+
+
+@pytest.fixture(scope="module")
+def arms() -> dict[str, ArmController]:
+    cfg = fast_config()
+    return {s: ArmController(s, cfg) for s in ("left", "right")}
+
+
+def rot(axis: str, a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+            "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+Q_HOME = np.array([0.0, -0.3, 0.0, 0.9, 0.0, 1.2, 0.0])  # ee in front of the base, above the table
+
+
+# ----------------------------------------------------------------------------- kinematics
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_symbolic_kinematics_match_pinocchio_to_1e9(side: str) -> None:
+    model = load_pinocchio("arm_hand", side)
+    data = model.createData()
+    kin = ArmKinematics(load_arm_model(side))
+    fid = model.getFrameId("base")
+    idx = [model.joints[model.getJointId(n)].idx_q for n in ARM_JOINT_NAMES]
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q_arm = rng.uniform(-2.0, 2.0, 7)
+        q = pin.neutral(model)
+        q[idx] = q_arm
+        pin.forwardKinematics(model, data, q)
+        pin.updateFramePlacements(model, data)
+        J_pin = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+        T = kin.T_world_ee(q_arm)
+        p_pin = data.oMf[fid].translation + np.asarray(BIMANUAL_BASE_POS_M[side])
+        assert np.abs(T[:3, 3] - p_pin).max() < 1e-9
+        R_hand = data.oMf[fid].rotation
+        assert np.abs(T[:3, :3] - R_hand @ kin.model.T_j7_ee[:3, :3]).max() < 1e-9
+        assert np.abs(kin.jac(q_arm) - J_pin[:, [model.joints[model.getJointId(n)].idx_v for n in ARM_JOINT_NAMES]]).max() < 1e-9
+
+
+def test_sphere_centres_match_pinocchio_link_frames() -> None:
+    model = load_pinocchio("arm_hand", "left")
+    data = model.createData()
+    kin = arm_models("left").fine
+    q_arm = np.array([0.3, -0.4, 0.2, 1.1, -0.5, 0.9, 0.4])
+    q = pin.neutral(model)
+    q[[model.joints[model.getJointId(n)].idx_q for n in ARM_JOINT_NAMES]] = q_arm
+    pin.forwardKinematics(model, data, q)
+    pin.updateFramePlacements(model, data)
+    C = kin.centers_world(q_arm)
+    base = np.asarray(BIMANUAL_BASE_POS_M["left"])
+    for s, c in zip(kin.model.spheres, C, strict=True):
+        M = data.oMf[model.getFrameId(s.link)]
+        if s.link.startswith("link"):
+            T_j = data.oMi[model.getJointId(ARM_JOINT_NAMES[s.joint - 1])] if s.joint else pin.SE3.Identity()
+            expect = T_j.rotation @ s.center_m + T_j.translation + base
+            assert np.abs(c - expect).max() < 1e-9
+        else:  # fingers at the open pose (q = 0 for the hand): their own link frame agrees
+            assert np.linalg.norm(c - (M.translation + base)) < 0.2
+
+
+def test_ee_frame_axes_are_the_operator_wrist_axes() -> None:
+    """x out of the palm (= hand base +y), z towards the fingers (= hand base +z)."""
+    R = load_arm_model("right").T_j7_ee[:3, :3]
+    assert np.allclose(R[:, 0], [0, 1, 0]) and np.allclose(R[:, 2], [0, 0, 1])
+    assert np.isclose(np.linalg.det(R), 1.0)
+
+
+# ----------------------------------------------------------------------------- config
+def test_paper_forms_need_ipopt() -> None:
+    with pytest.raises(ValueError, match="ipopt"):
+        ArmControlConfig.model_validate({"terms": {"collision_form": "paper"}})
+    ArmControlConfig.model_validate({"terms": {"collision_form": "paper"}, "solver": {"kind": "ipopt"}})
+
+
+# ----------------------------------------------------------------------------- tracking
+def _run_both(arms: dict[str, ArmController], targets: dict[str, list[np.ndarray]], q0: dict[str, np.ndarray],
+              *, check: bool = True) -> dict[str, list]:
+    """Run both arms tick by tick (left sees right's last command, right sees left's new one)."""
+    q = {s: q0[s].copy() for s in arms}
+    log: dict[str, list] = {s: [] for s in arms}
+    n = len(next(iter(targets.values())))
+    for k in range(n):
+        for s, other in (("left", "right"), ("right", "left")):
+            ctl = arms[s]
+            st = ctl.step(q[s], targets[s][k], dt_s=DT, q_other=q[other])
+            if check:
+                assert_safe(ctl, q[s], st.q_rad, q[other])
+            q[s] = st.q_rad
+            log[s].append(st)
+    return log
+
+
+def assert_safe(ctl: ArmController, q_prev: np.ndarray, q: np.ndarray, q_other: np.ndarray) -> None:
+    s = ctl.config.safety
+    assert np.all(np.isfinite(q))
+    assert np.all(q >= ctl.models.fine.model.q_min_rad) and np.all(q <= ctl.models.fine.model.q_max_rad)
+    assert np.all(np.abs(q - q_prev) <= np.asarray(s.v_max_rad_s) * DT + 1e-12)
+    other_fine, _ = ctl.other_spheres(q_other)
+    c, _ = ctl.checks(q, other_fine)
+    assert c.self_m >= s.margin_m, c
+    assert c.other_m >= s.margin_m, c
+    assert c.env_m >= s.margin_m, c
+    if ctl.config.terms.singularity:
+        assert c.sigma_min >= s.sigma_floor, c
+
+
+def test_tracks_a_smooth_reachable_bimanual_trajectory_within_5mm_and_2deg(arms) -> None:  # type: ignore[no-untyped-def]
+    q0 = {s: Q_HOME for s in arms}
+    T0 = {s: arms[s].models.fine.T_world_ee(Q_HOME) for s in arms}
+    n = 240
+    targets: dict[str, list[np.ndarray]] = {s: [] for s in arms}
+    for k in range(n):
+        t = k * DT
+        for s, sign in (("left", 1), ("right", -1)):
+            T = T0[s].copy()
+            T[:3, 3] += [0.08 * np.sin(0.8 * t), sign * 0.05 * (1 - np.cos(0.8 * t)), 0.05 * np.sin(0.6 * t)]
+            T[:3, :3] = rot("z", 0.3 * np.sin(0.5 * t)) @ rot("x", 0.2 * np.sin(0.7 * t)) @ T[:3, :3]
+            targets[s].append(T)
+    log = _run_both(arms, targets, q0)
+    for s in arms:
+        pos = np.array([st.pos_err_m for st in log[s]])
+        ang = np.array([st.rot_err_rad for st in log[s]])
+        assert pos.max() <= 0.005, (s, pos.max())
+        assert np.degrees(ang.max()) <= 2.0, (s, np.degrees(ang.max()))
+
+
+# ----------------------------------------------------------------------------- adversarial safety
+def _scenario_targets(arms: dict[str, ArmController], name: str, n: int) -> dict[str, list[np.ndarray]]:
+    T0 = {s: arms[s].models.fine.T_world_ee(Q_HOME) for s in arms}
+    out: dict[str, list[np.ndarray]] = {s: [] for s in arms}
+    rng = np.random.default_rng(3)
+    for k in range(n):
+        for s in arms:
+            T = T0[s].copy()
+            if name == "through_each_other":  # each wrist to the other arm's side
+                T[1, 3] = -T0[s][1, 3] * min(1.0, k / 60)
+                T[0, 3] = 0.45
+            elif name == "into_the_table":
+                T[0, 3], T[2, 3] = 0.55, 0.25 - 0.5 * min(1.0, k / 80)
+            elif name == "straight_elbow":  # straight out at shoulder height
+                T[:3, 3] = [1.2, BIMANUAL_BASE_POS_M[s][1], 0.27]
+                T[:3, :3] = rot("y", np.pi / 2) @ rot("z", np.pi / 2)
+            elif name == "out_of_reach":
+                T[:3, 3] = [0.2, 3.0 * np.sign(BIMANUAL_BASE_POS_M[s][1]), 2.0]
+            elif name == "teleports":
+                T[:3, 3] = rng.uniform([-0.5, -1.0, -0.5], [1.2, 1.0, 1.2])
+                T[:3, :3] = rot("z", rng.uniform(-3, 3)) @ rot("y", rng.uniform(-3, 3))
+            elif name == "nan":
+                if k % 3 == 0:
+                    T[0, 3] = np.nan
+                else:
+                    T[:3, 3] += rng.normal(0, 0.3, 3)
+            out[s].append(T)
+    return out
+
+
+SCENARIOS = ["through_each_other", "into_the_table", "straight_elbow", "out_of_reach", "teleports", "nan"]
+
+
+@pytest.fixture(scope="module")
+def adversarial_logs(arms) -> dict[str, tuple[dict, list]]:  # type: ignore[no-untyped-def]
+    out = {}
+    for name in SCENARIOS:
+        n = 240 if name == "straight_elbow" else 100  # the elbow needs ~2 s to unfold
+        targets = _scenario_targets(arms, name, n)
+        q = {s: Q_HOME.copy() for s in arms}
+        log = _run_both(arms, targets, q)  # asserts every tick (limits, |Δq|, distances, σ_min)
+        out[name] = (log, [(log["left"][k].q_rad, log["right"][k].q_rad) for k in range(n)])
+    return out
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_adversarial_targets_never_leave_the_safe_set(adversarial_logs, name: str) -> None:  # type: ignore[no-untyped-def]
+    log, _ = adversarial_logs[name]
+    # _run_both asserted every tick; also check the arms were actually pushed (not trivially held)
+    moved = max(np.abs(log[s][-1].q_rad - Q_HOME).max() for s in log)
+    assert moved > 0.05 or name == "nan"
+
+
+def test_mujoco_finds_no_arm_arm_or_arm_table_contact_for_the_commands(adversarial_logs) -> None:  # type: ignore[no-untyped-def]
+    """MuJoCo's own geoms (capsules, boxes) at every commanded configuration: no contact with the
+    table/pedestal (MuJoCo contacts) and a positive distance between the two arms' geoms
+    (``mj_geomDistance``: robot geoms do not collide with each other in the scene)."""
+    mujoco = pytest.importorskip("mujoco")
+    from bunny.robots import load_mujoco
+
+    m = load_mujoco("bimanual")
+    d = mujoco.MjData(m)
+    adr = {s: [m.joint(f"{s}_{n}").qposadr[0] for n in ARM_JOINT_NAMES] for s in ("left", "right")}
+    body_side = {}
+    for g in range(m.ngeom):
+        name = m.body(m.geom_bodyid[g]).name
+        body_side[g] = "left" if name.startswith("left_") else "right" if name.startswith("right_") else None
+    arm_geoms = {s: [g for g in range(m.ngeom) if body_side[g] == s and m.geom_contype[g]] for s in ("left", "right")}
+    world = {m.geom("table").id, m.geom("pedestal").id}
+    base_links = {"left_link_base", "right_link_base"}  # stand on the pedestal by design
+    checked = 0
+    for name, (_, qs) in adversarial_logs.items():
+        for ql, qr in qs[::5]:
+            d.qpos[:] = 0
+            d.qpos[adr["left"]], d.qpos[adr["right"]] = ql, qr
+            mujoco.mj_forward(m, d)
+            for c in d.contact[: d.ncon]:
+                pair = {c.geom1, c.geom2}
+                if pair & world:
+                    other = (pair - world).pop() if len(pair - world) == 1 else None
+                    if other is not None and m.body(m.geom_bodyid[other]).name not in base_links:
+                        assert c.dist >= 0, (name, m.body(m.geom_bodyid[other]).name)
+            for gl in arm_geoms["left"]:
+                for gr in arm_geoms["right"]:
+                    dist = mujoco.mj_geomDistance(m, d, gl, gr, 0.05, None)
+                    assert dist > 0, (name, m.body(m.geom_bodyid[gl]).name, m.body(m.geom_bodyid[gr]).name)
+            checked += 1
+    assert checked > 100
+
+
+def test_singularity_term_keeps_sigma_min_above_its_floor_at_a_straight_arm(adversarial_logs, arms) -> None:  # type: ignore[no-untyped-def]
+    log, _ = adversarial_logs["straight_elbow"]
+    sig = np.array([st.checks.sigma_min for st in log["left"]])
+    assert sig.min() >= arms["left"].config.safety.sigma_floor
+    assert any(st.sin_active for st in log["left"])  # the term did engage
+
+
+def test_without_the_singularity_term_the_same_target_goes_more_singular(arms) -> None:  # type: ignore[no-untyped-def]
+    cfg = fast_config(terms={"singularity": False})
+    ctl = ArmController("left", cfg)
+    targets = _scenario_targets(arms, "straight_elbow", 240)["left"]
+    q_on, q_off = Q_HOME.copy(), Q_HOME.copy()
+    for T in targets:
+        q_on = arms["left"].step(q_on, T, dt_s=DT).q_rad
+        q_off = ctl.step(q_off, T, dt_s=DT).q_rad
+    s_on = ctl.checks(q_on, None)[0].sigma_min
+    s_off = ctl.checks(q_off, None)[0].sigma_min
+    assert s_on > s_off
+
+
+def test_nan_target_holds(arms) -> None:  # type: ignore[no-untyped-def]
+    T = np.full((4, 4), np.nan)
+    st = arms["left"].step(Q_HOME, T, dt_s=DT)
+    assert np.array_equal(st.q_rad, Q_HOME) and st.solve is None
+
+
+def test_startup_phase_moves_at_reduced_speed(arms) -> None:  # type: ignore[no-untyped-def]
+    T = arms["left"].models.fine.T_world_ee(Q_HOME)
+    T[:3, 3] += [0.15, 0.0, 0.1]
+    slow = arms["left"].step(Q_HOME, T, dt_s=DT, startup=True).q_rad
+    fast = arms["left"].step(Q_HOME, T, dt_s=DT, startup=False).q_rad
+    v = np.asarray(arms["left"].config.safety.v_max_rad_s)
+    assert np.all(np.abs(slow - Q_HOME) <= v * DT / 3 + 1e-12)
+    assert np.abs(fast - Q_HOME).max() > np.abs(slow - Q_HOME).max() * 1.5
+
+
+def test_ipopt_with_the_papers_forms_also_tracks() -> None:
+    cfg = ArmControlConfig.model_validate({"solver": {"kind": "ipopt"},
+                                           "terms": {"ik_form": "paper", "collision_form": "paper"}})
+    ctl = ArmController("right", cfg)
+    T = ctl.models.fine.T_world_ee(Q_HOME)
+    T[:3, 3] += [0.03, 0.02, -0.02]
+    q = Q_HOME.copy()
+    for _ in range(40):
+        q = ctl.step(q, T, dt_s=DT).q_rad
+    assert np.linalg.norm(ctl.models.fine.T_world_ee(q)[:3, 3] - T[:3, 3]) < 0.005
+
+
+def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import bunny_services.arm_control.solver as solver_mod
+
+    builds = []
+    real_build = solver_mod._build
+    monkeypatch.setattr(solver_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
+    over = {"terms": {"collision": False, "environment": False, "singularity": False}}
+    fast = ArmController("left", fast_config(**over))
+    cfg = ArmControlConfig.model_validate({**over, "solver": {"codegen": True, "cache_dir": str(tmp_path)}})
+    compiled = ArmController("left", cfg)
+    from bunny_services.arm_control import controller as ctl_mod
+    ctl_mod._SOLVERS.clear()  # a new process would look up the disk cache again: no rebuild
+    ArmController("left", cfg)
+    assert len(builds) == 1 and len(list(tmp_path.glob("*/solver.so"))) == 1
+    T = fast.models.fine.T_world_ee(Q_HOME)
+    T[:3, 3] += [0.05, -0.03, 0.02]
+    a, b = fast.step(Q_HOME, T, dt_s=DT).q_rad, compiled.step(Q_HOME, T, dt_s=DT).q_rad
+    assert np.abs(a - b).max() < 1e-6
+
+
+# ----------------------------------------------------------------------------- teleop
+def wrist(p: tuple[float, float, float], yaw: float = 0.0) -> np.ndarray:
+    """An operator wrist, hand flat (palm down: x = -z world), fingers pointing along ``yaw``."""
+    T = np.eye(4)
+    T[:3, :3] = rot("z", yaw) @ np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    T[:3, 3] = p
+    return T
+
+
+def ee_pose(p: tuple[float, float, float]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rot("y", np.pi / 2)
+    T[:3, 3] = p
+    return T
+
+
+TCFG = Teleop(filter_pos_alpha=1.0, filter_rot_alpha=1.0, stable_hold_s=0.5, auto_init_mode=None)
+# asymmetric: human hands 0.5 m apart off-centre, robot ees 0.8 m apart at other heights
+W0 = {"left": (0.30, 0.35, 1.10), "right": (0.32, -0.15, 1.05)}
+E0 = {"left": (0.45, 0.40, 0.30), "right": (0.40, -0.40, 0.35)}
+
+
+def engaged(mode: str, scale: float = 1.0) -> TeleopMapper:
+    tm = TeleopMapper(TCFG)
+    tm.request_init(mode, scale)  # type: ignore[arg-type]
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    for k in range(60):
+        out = tm.update(k * DT, {s: wrist(W0[s]) for s in W0}, ee)
+    assert tm.state == "engaged" and out.targets["left"] is not None
+    return tm
+
+
+def move(tm: TeleopMapper, dl: tuple, dr: tuple) -> dict[str, np.ndarray]:
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    w = {"left": wrist(tuple(np.add(W0["left"], dl))), "right": wrist(tuple(np.add(W0["right"], dr)))}
+    out = tm.update(10.0, w, ee)
+    return {s: out.targets[s][:3, 3] for s in ("left", "right")}  # type: ignore[index]
+
+
+def test_engages_only_after_the_hands_are_held_still() -> None:
+    tm = TeleopMapper(TCFG)
+    tm.request_init("align_separately")
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    for k in range(100):  # moving 1 cm per frame: never stable
+        out = tm.update(k * DT, {s: wrist(tuple(np.add(W0[s], (0.01 * k, 0, 0)))) for s in W0}, ee)
+        assert out.targets == {"left": None, "right": None}
+    assert tm.state == "waiting"
+    for k in range(100, 200):
+        tm.update(k * DT, {s: wrist(W0[s]) for s in W0}, ee)
+    assert tm.state == "engaged"
+
+
+def test_align_separately_each_ee_starts_where_it_is_and_follows_its_own_wrist() -> None:
+    tm = engaged("align_separately", scale=2.0)
+    t = move(tm, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert np.allclose(t["left"], E0["left"]) and np.allclose(t["right"], E0["right"])
+    t = move(tm, (0.05, 0.0, 0.0), (0.0, 0.0, -0.02))
+    assert np.allclose(t["left"], np.add(E0["left"], (0.10, 0, 0)))
+    assert np.allclose(t["right"], np.add(E0["right"], (0, 0, -0.04)))
+
+
+def test_align_center_the_ee_midpoint_follows_the_wrist_midpoint() -> None:
+    tm = engaged("align_center")
+    mid_e = (np.asarray(E0["left"]) + np.asarray(E0["right"])) / 2
+    t = move(tm, (0, 0, 0), (0, 0, 0))
+    assert np.allclose((t["left"] + t["right"]) / 2, mid_e)
+    # each ee keeps the operator's offset from the midpoint (not the robot's own spacing)
+    assert np.allclose(t["left"] - t["right"], np.subtract(W0["left"], W0["right"]))
+    t = move(tm, (0.1, 0.02, 0.0), (0.0, 0.04, 0.06))
+    assert np.allclose((t["left"] + t["right"]) / 2, mid_e + np.array([0.05, 0.03, 0.03]))
+
+
+@pytest.mark.parametrize("lead", ["left", "right"])
+def test_align_left_or_right_one_sides_frame_for_both(lead: str) -> None:
+    other = "right" if lead == "left" else "left"
+    tm = engaged(f"align_{lead}")
+    t = move(tm, (0, 0, 0), (0, 0, 0))
+    assert np.allclose(t[lead], E0[lead])  # the lead ee stays
+    assert np.allclose(t[other] - t[lead], np.subtract(W0[other], W0[lead]))  # the other keeps the human offset
+    d = {"left": (0.03, 0.0, 0.01), "right": (0.0, -0.02, 0.05)}
+    t = move(tm, d["left"], d["right"])
+    assert np.allclose(t[lead], np.add(E0[lead], d[lead]))
+    assert np.allclose(t[other] - t[lead], np.subtract(np.add(W0[other], d[other]), np.add(W0[lead], d[lead])))
+
+
+def test_the_human_frame_is_gravity_aligned_by_the_wrist_heading() -> None:
+    """An operator facing +y (yaw 90°) moving along their own forward moves the robot along +x."""
+    tm = TeleopMapper(TCFG)
+    tm.request_init("align_separately")
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    W = {s: wrist(W0[s], yaw=np.pi / 2) for s in W0}
+    for k in range(60):
+        tm.update(k * DT, W, ee)
+    W2 = {s: W[s].copy() for s in W}
+    W2["left"][1, 3] += 0.1  # operator's forward
+    out = tm.update(2.0, W2, ee)
+    assert np.allclose(out.targets["left"][:3, 3], np.add(E0["left"], (0.1, 0, 0)))  # type: ignore[index]
+    assert np.allclose(yaw_frame([W["left"][:3, :3]]), rot("z", np.pi / 2))
+
+
+def test_wrist_rotation_maps_relative_to_the_ee_at_engage() -> None:
+    tm = engaged("align_separately")
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    w = {s: wrist(W0[s]) for s in W0}
+    w["left"][:3, :3] = rot("z", 0.3) @ w["left"][:3, :3]
+    out = tm.update(10.0, w, ee)
+    R = out.targets["left"][:3, :3]  # type: ignore[index]
+    assert np.isclose(rotation_angle(R @ ee["left"][:3, :3].T), 0.3)
+    assert np.allclose(out.targets["right"][:3, :3], ee["right"][:3, :3])  # type: ignore[index]
+
+
+def test_clutch_pauses_and_resumes_without_a_jump() -> None:
+    tm = engaged("align_center")
+    assert tm.set_clutch(False) == "paused"
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    for k in range(1, 31):  # the operator moves 37 cm while paused
+        far = {s: wrist(tuple(np.add(W0[s], np.multiply((0.3, 0.2, -0.1), k / 30)))) for s in W0}
+        out = tm.update(11.0, far, ee)
+        assert out.targets == {"left": None, "right": None}  # hold while paused
+    assert tm.set_clutch(True) == "engaged"
+    out = tm.update(11.1, far, ee)  # first frame after resume: the target is where the ee is
+    for s in ("left", "right"):
+        assert np.allclose(out.targets[s], ee[s])  # type: ignore[arg-type]
+    far2 = {s: far[s].copy() for s in far}
+    far2["left"][0, 3] += 0.05
+    out = tm.update(11.2, far2, ee)
+    assert np.allclose(out.targets["left"][:3, 3], np.add(E0["left"], (0.05, 0, 0)))  # type: ignore[index]
+
+
+def test_reinitialise_on_request_at_any_time() -> None:
+    tm = engaged("align_separately")
+    tm.request_init("align_center", 0.5)
+    assert tm.state == "waiting" and tm.scale == 0.5
+    out = tm.update(20.0, {s: wrist(W0[s]) for s in W0}, {s: ee_pose(E0[s]) for s in E0})
+    assert out.targets == {"left": None, "right": None}
+
+
+def test_an_untracked_hand_holds_its_arm_and_resumes_without_a_jump() -> None:
+    tm = engaged("align_separately")
+    ee = {s: ee_pose(E0[s]) for s in E0}
+    out = tm.update(10.0, {"left": None, "right": wrist(W0["right"])}, ee)
+    assert out.targets["left"] is None and out.targets["right"] is not None
+    moved = wrist(tuple(np.add(W0["left"], (0.1, 0.1, 0.0))))  # re-found 14 cm away
+    out = tm.update(10.1, {"left": moved, "right": wrist(W0["right"])}, ee)
+    assert np.allclose(out.targets["left"], ee["left"])  # type: ignore[arg-type]
+
+
+def test_jump_rejection_holds_then_reanchors_a_wrist_that_stays_at_the_new_place() -> None:
+    f = WristFilter(Teleop(filter_pos_alpha=1.0, filter_rot_alpha=1.0, jump_confirm_frames=5))
+    assert f.update(wrist((0, 0, 1)))[1] == "first"
+    assert f.update(wrist((0.5, 0, 1)))[1] == "jump"  # one teleport frame: dropped
+    assert f.update(wrist((0.01, 0, 1)))[1] == "ok"   # back: it was a glitch
+    events = [f.update(wrist((0.5, 0, 1)))[1] for _ in range(5)]
+    assert events == ["jump"] * 4 + ["rejumped"]
+
+
+def test_wrist_filter_low_passes_position_and_rotation() -> None:
+    f = WristFilter(Teleop(filter_pos_alpha=0.5, filter_rot_alpha=0.5))
+    f.update(wrist((0, 0, 1)))
+    T, ev = f.update(wrist((0.02, 0, 1), yaw=0.2))
+    assert ev == "ok" and np.isclose(T[0, 3], 0.01)  # type: ignore[index]
+    assert np.isclose(rotation_angle(T[:3, :3].T @ wrist((0, 0, 1))[:3, :3]), 0.1)  # type: ignore[index]

@@ -1,0 +1,152 @@
+"""arm-control as a service through the in-process router: frames and joint states in, commands out."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from bunny import keys
+from bunny.bus import CONTROL
+from bunny.messages import (
+    ArmInitRequest,
+    ArmJointCommand,
+    ClutchRequest,
+    CommandReply,
+    HandPose,
+    HandTrackingFrame,
+    JointState,
+    ServiceStats,
+)
+from bunny.service import ServiceThread
+from bunny_services.arm_control.config import ArmControlConfig
+from bunny_services.arm_control.controller import arm_models
+from bunny_services.arm_control.service import ArmControl
+
+Q_HOME = np.array([0.0, -0.3, 0.0, 0.9, 0.0, 1.2, 0.0])
+
+
+def hand(p: np.ndarray, tracked: bool = True) -> HandPose:
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # palm down, fingers forward
+    T[:3, 3] = p
+    return HandPose(tracked=tracked, T_world_wrist=T, T_avp_wrist=np.eye(4), T_wrist_joints=np.tile(np.eye(4), (27, 1, 1)))
+
+
+def frame(seq: int, pl: np.ndarray, pr: np.ndarray, left_tracked: bool = True) -> HandTrackingFrame:
+    now = time.time_ns()
+    return HandTrackingFrame(seq=seq, capture_stamp_ns=now, receive_stamp_ns=now, left=hand(pl, left_tracked),
+                             right=hand(pr), T_world_head=np.eye(4), T_avp_head=np.eye(4))
+
+
+def state(side: str, q: np.ndarray, seq: int) -> JointState:
+    z7, z10 = np.zeros(7), np.zeros(10)
+    return JointState(side=side, stamp_ns=time.time_ns(), seq=seq, arm_q_rad=q, arm_dq_rad_s=z7, arm_effort_nm=z7,
+                      hand_q_rad=z10, hand_dq_rad_s=z10, hand_effort=z10)
+
+
+def test_service_follows_the_wrists_and_obeys_clutch_init_and_staleness(router) -> None:  # type: ignore[no-untyped-def]
+    cfg = ArmControlConfig.model_validate({
+        "bus": router.client_config().model_dump(), "stats_period_s": 0.2, "solver": {"codegen": False},
+        "teleop": {"stable_hold_s": 0.2, "filter_pos_alpha": 1.0, "filter_rot_alpha": 1.0, "stale_after_s": 0.15},
+    })
+    bus = router.client("test")
+    cmds: dict[str, list[ArmJointCommand]] = {"left": [], "right": []}
+    lock = threading.Lock()
+    pubs = {s: bus.publisher(keys.joint_state(s), JointState, qos=CONTROL) for s in cmds}
+    seqs = {"left": 0, "right": 0}
+
+    def on_cmd(r) -> None:  # type: ignore[no-untyped-def]  # a perfect robot: the state is the command
+        with lock:
+            cmds[r.msg.side].append(r.msg)
+            seqs[r.msg.side] += 1
+        pubs[r.msg.side].put(state(r.msg.side, r.msg.q_rad, seqs[r.msg.side]))
+
+    for s in cmds:
+        bus.subscribe(keys.arm_command(s), ArmJointCommand, on_cmd)
+    stats: list[ServiceStats] = []
+    bus.subscribe(keys.stats("arm-control", cfg.instance), ServiceStats, lambda r: stats.append(r.msg))
+    frames = bus.publisher(keys.HAND_FRAMES, HandTrackingFrame, qos=CONTROL)
+    pl, pr = np.array([0.3, 0.3, 1.1]), np.array([0.3, -0.2, 1.1])
+    with ServiceThread(ArmControl, cfg, start_timeout_s=60):
+        for _ in range(20):
+            for s in cmds:
+                pubs[s].put(state(s, Q_HOME, 0))
+            time.sleep(0.02)
+        seq = 0
+
+        def send(n: int, dl=(0.0, 0.0, 0.0), left_tracked: bool = True) -> None:  # type: ignore[no-untyped-def]
+            nonlocal seq
+            for k in range(n):
+                seq += 1
+                frames.put(frame(seq, pl + np.multiply(dl, (k + 1) / n), pr, left_tracked))
+                time.sleep(1 / 90)
+            deadline = time.monotonic() + 3.0  # let the service catch up with the last frame
+            while time.monotonic() < deadline:
+                with lock:
+                    if cmds["right"] and cmds["right"][-1].source_seq == seq:
+                        break
+                time.sleep(0.01)
+
+        send(45)  # held still for 0.5 s: engaged
+        T0 = arm_models("left").fine.T_world_ee(Q_HOME)
+        send(90, dl=(0.06, 0.0, 0.0))  # left wrist 6 cm forward over 1 s
+        pl = pl + np.array([0.06, 0.0, 0.0])
+        send(60)  # and held there
+        with lock:
+            last = cmds["left"][-1]
+            assert last.source_seq == seq
+        T = arm_models("left").fine.T_world_ee(last.q_rad)
+        assert abs((T[0, 3] - T0[0, 3]) - 0.06) < 0.005  # followed in +x
+        assert np.linalg.norm(T[1:3, 3] - T0[1:3, 3]) < 0.005
+        # right arm did not move
+        Tr = arm_models("right").fine.T_world_ee(cmds["right"][-1].q_rad)
+        assert np.linalg.norm(Tr[:3, 3] - arm_models("right").fine.T_world_ee(Q_HOME)[:3, 3]) < 0.005
+
+        # clutch: pause, move, the arm holds; resume: no jump
+        reply = bus.request(keys.rpc("arm-control", "clutch"), ClutchRequest(engaged=False), CommandReply)
+        assert reply.ok and reply.detail == "paused"
+        with lock:
+            n0 = len(cmds["left"])
+        send(30, dl=(-0.1, 0.0, 0.0))
+        with lock:
+            held = [c.q_rad for c in cmds["left"][n0 + 2:]]
+        assert held and all(np.array_equal(q, held[0]) for q in held)
+        reply = bus.request(keys.rpc("arm-control", "clutch"), ClutchRequest(engaged=True), CommandReply)
+        assert reply.detail == "engaged"
+        pl = pl + np.array([-0.1, 0.0, 0.0])
+        send(10)
+        with lock:
+            q_after = cmds["left"][-1].q_rad
+        assert np.abs(q_after - held[0]).max() < 1e-3  # resumed where it was
+
+        # an untracked left hand: the left arm holds, the right still gets commands
+        with lock:
+            n0 = len(cmds["left"])
+        send(20, dl=(0.05, 0, 0), left_tracked=False)
+        with lock:
+            assert all(np.array_equal(c.q_rad, q_after) for c in cmds["left"][n0:])
+
+        # stale stream: hold commands (source_seq -1) keep coming
+        time.sleep(0.5)
+        with lock:
+            assert cmds["left"][-1].source_seq == -1 and np.array_equal(cmds["left"][-1].q_rad, q_after)
+
+        # re-initialise on request
+        reply = bus.request(keys.rpc("arm-control", "init"), ArmInitRequest(mode="align_center", motion_scale=0.5),
+                            CommandReply)
+        assert reply.ok and "align_center" in reply.detail
+        time.sleep(0.3)
+    gauges = stats[-1].gauges
+    for name in ("left/solve_ms_p50", "left/min_sphere_dist_m", "left/sigma_min", "left/iterations",
+                 "right/solve_ms_p99", "right/active_terms"):
+        assert name in gauges, sorted(gauges)
+    assert gauges["left/min_sphere_dist_m"] >= cfg.safety.margin_m
+    assert stats[-1].counters.get("requests/clutch") == 2
+
+
+def test_cli_prints_its_config() -> None:
+    from bunny_services.arm_control.service import cli
+
+    assert cli(["--print-config", "--set", "solver.kind=ipopt"]) == 0

@@ -1,0 +1,162 @@
+"""robot-driver through the in-process router: commands in; applied commands, joint states and
+tactile frames out at their rates; bad commands counted; e-stop and reset requests; cameras;
+a subprocess that stops cleanly on SIGTERM."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from bunny import keys
+from bunny.bus import RequestError
+from bunny.messages import (
+    ArmJointCommand,
+    CameraFrame,
+    EmergencyStopRequest,
+    HandJointCommand,
+    JointState,
+    ResetRequest,
+    ServiceStats,
+    TactileFrame,
+)
+from bunny.service import ServiceThread
+from bunny.testing import InProcessRouter, ServiceProcess
+from bunny_services.robot_driver.config import RobotDriverConfig
+from bunny_services.robot_driver.service import RobotDriver
+
+HOME = np.array(RobotDriverConfig().sim.home_q_rad)
+
+
+def config(router: InProcessRouter, **kw: object) -> RobotDriverConfig:
+    return RobotDriverConfig(bus=router.client_config(), instance="t", stats_period_s=0.2,
+                             sim={"viewer": False, **kw.pop("sim", {})}, **kw)  # type: ignore[arg-type]
+
+
+def collect(bus, key, cls):  # type: ignore[no-untyped-def]
+    got: list = []
+    bus.subscribe(key, cls, lambda r: got.append((time.monotonic(), r.msg)))
+    return got
+
+
+def wait_for(pred, timeout_s: float = 5.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+def test_commands_in_applied_commands_states_and_touch_out_at_their_rates(router: InProcessRouter) -> None:
+    c = router.client("operator")
+    states = collect(c, keys.joint_state("left"), JointState)
+    applied = collect(c, keys.applied_arm_command("left"), ArmJointCommand)
+    applied_hand = collect(c, keys.applied_hand_command("right"), HandJointCommand)
+    touch = collect(c, keys.tactile("right"), TactileFrame)
+    arm = c.publisher(keys.arm_command("left"), ArmJointCommand)
+    hand = c.publisher(keys.hand_command("right"), HandJointCommand)
+    target = HOME + np.array([0.05, -0.05, 0.05, 0.05, -0.05, 0.05, 0.1])
+    hand_target = np.array([0.3, 0.3, 0.3, 0.3, 0.2, -0.2])
+    with ServiceThread(RobotDriver, config(router)):
+        t0 = time.monotonic()
+        seq = 0
+        while time.monotonic() - t0 < 2.0:
+            arm.put(ArmJointCommand(side="left", stamp_ns=time.time_ns(), source_seq=seq, q_rad=target))
+            hand.put(HandJointCommand(side="right", stamp_ns=time.time_ns(), source_seq=seq,
+                                      q_active_rad=hand_target, q_full_rad=np.zeros(10)))
+            seq += 1
+            time.sleep(0.01)
+    for got in (states, applied, applied_hand, touch):
+        window = [t for t, _ in got if t0 + 0.5 <= t <= t0 + 1.5]
+        assert len(window) >= 80, len(window)  # 100 Hz, with slack for a loaded 2-core machine
+    assert np.allclose(applied[-1][1].q_rad, target)  # after the soft start: what was asked
+    assert applied[-1][1].source_seq > 0
+    assert np.degrees(np.abs(states[-1][1].arm_q_rad - target)).max() < 1.0
+    assert np.allclose(applied_hand[-1][1].q_active_rad, hand_target)
+    assert applied_hand[-1][1].q_full_rad.shape == (10,)
+    assert touch[-1][1].fsr_counts.shape == (30,) and touch[-1][1].fsr_counts.max() == 0  # nothing touched
+    seqs = [m.seq for _, m in states]
+    assert seqs == sorted(seqs)
+
+
+def test_bad_commands_are_rejected_counted_and_move_nothing(router: InProcessRouter) -> None:
+    c = router.client("operator")
+    stats = collect(c, keys.stats("robot-driver", "t"), ServiceStats)
+    applied = collect(c, keys.applied_arm_command("left"), ArmJointCommand)
+    hand = c.publisher(keys.hand_command("left"), HandJointCommand)
+    arm_wrong_side = c.publisher(keys.arm_command("left"), ArmJointCommand)
+    with ServiceThread(RobotDriver, config(router)):
+        for _ in range(20):
+            c.session.put(keys.arm_command("left"), b"\x93garbage")  # not a message (NaN cannot even be encoded)
+            hand.put(HandJointCommand(side="left", stamp_ns=time.time_ns(), q_active_rad=np.zeros(5),
+                                      q_full_rad=np.zeros(10)))
+            arm_wrong_side.put(ArmJointCommand(side="right", stamp_ns=time.time_ns(), q_rad=HOME + 0.3))
+            time.sleep(0.01)
+        wait_for(lambda: any(s.counters.get("rejected/left/hand/shape", 0) >= 5 for _, s in stats))
+        time.sleep(0.3)
+    counters = stats[-1][1].counters
+    assert counters["rejected/left/hand/shape"] >= 10
+    assert counters["rejected/left/arm/side_mismatch"] >= 10
+    assert counters[f"rejected/{keys.arm_command('left')}"] >= 1  # the codec's count (a ring of one drops some unread)
+    assert all(np.allclose(m.q_rad, applied[0][1].q_rad) for _, m in applied)  # held still throughout
+
+
+def test_emergency_stop_request_holds_then_release_soft_starts(router: InProcessRouter) -> None:
+    c = router.client("operator")
+    applied = collect(c, keys.applied_arm_command("left"), ArmJointCommand)
+    arm = c.publisher(keys.arm_command("left"), ArmJointCommand)
+    with ServiceThread(RobotDriver, config(router)) as svc:
+        reply = c.request(keys.rpc("robot-driver", "estop"), EmergencyStopRequest(reason="test"))
+        assert reply.ok and svc.service.safety.estopped
+        n = len(applied)
+        for _ in range(30):
+            arm.put(ArmJointCommand(side="left", stamp_ns=time.time_ns(), q_rad=HOME + 0.3))
+            time.sleep(0.01)
+        held = [m.q_rad for _, m in applied[n:]]
+        assert held and all(np.allclose(q, held[0]) for q in held)
+        assert svc.service.counters.get("rejected/left/arm/estopped") > 0
+        assert c.request(keys.rpc("robot-driver", "estop"), EmergencyStopRequest(reason="ok", release=True)).ok
+        for _ in range(30):
+            arm.put(ArmJointCommand(side="left", stamp_ns=time.time_ns(), q_rad=HOME + 0.3))
+            time.sleep(0.01)
+        assert svc.service.safety.sides["left"].arm.mode == "soft_start"
+        assert not np.allclose(applied[-1][1].q_rad, held[0])
+
+
+def test_reset_request_places_objects_by_seed(router: InProcessRouter) -> None:
+    c = router.client("operator")
+    with ServiceThread(RobotDriver, config(router)) as svc:
+        assert c.request(keys.rpc("robot-driver", "reset"), ResetRequest(seed=11)).ok
+        p11 = svc.service.driver.data.body("box").xpos.copy()
+        assert c.request(keys.rpc("robot-driver", "reset"), ResetRequest(seed=12)).ok
+        assert not np.allclose(svc.service.driver.data.body("box").xpos[:2], p11[:2])
+        with pytest.raises(RequestError):
+            c.request(keys.rpc("robot-driver", "reset"), EmergencyStopRequest(reason="wrong type"), timeout_s=1.0)
+
+
+def test_cameras_publish_jpeg_frames_when_enabled(router: InProcessRouter) -> None:
+    from bunny_services.robot_driver.camera import CameraRenderer, RenderError
+    from bunny_services.robot_driver.scene import build_scene
+
+    try:
+        CameraRenderer(build_scene(), 32, 32, "egl").close()
+    except RenderError as exc:
+        pytest.skip(f"no EGL offscreen rendering here: {exc}")
+    c = router.client("operator")
+    front = collect(c, keys.camera("front"), CameraFrame)
+    top = collect(c, keys.camera("top"), CameraFrame)
+    cams = {"enabled": True, "rate_hz": 10, "width_px": 160, "height_px": 120}
+    with ServiceThread(RobotDriver, config(router, sim={"cameras": cams})):
+        wait_for(lambda: len(front) >= 3 and len(top) >= 3, 10.0)
+    frame = front[-1][1]
+    assert frame.encoding == "jpeg" and frame.data[:2] == b"\xff\xd8" and (frame.width_px, frame.height_px) == (160, 120)
+
+
+def test_subprocess_publishes_states_and_stops_on_sigterm(router: InProcessRouter) -> None:
+    c = router.client("operator")
+    states = collect(c, keys.joint_state("right"), JointState)
+    args = ["robot-driver", "--connect", router.endpoint, "--set", "sim.viewer=off"]
+    with ServiceProcess(args) as proc:
+        wait_for(lambda: len(states) >= 20, 20.0)
+        code, seconds = proc.terminate()
+    assert code == 0 and seconds < 2.0

@@ -1,0 +1,254 @@
+"""robot-driver MuJoCo backend: tracking, touch on a scripted grasp, watchdog hold and resume,
+object placement and the offscreen cameras. Physics is stepped on demand (simulated time), the
+safety layer in between as in the service."""
+
+from __future__ import annotations
+
+import io
+import itertools
+
+import mujoco
+import numpy as np
+import pytest
+
+from bunny.robots import ARM_JOINT_NAMES, scene_names
+from bunny_services.robot_driver import scene
+from bunny_services.robot_driver.config import RobotDriverConfig
+from bunny_services.robot_driver.drivers.base import SideTargets
+from bunny_services.robot_driver.drivers.mujoco_sim import MujocoSim
+from bunny_services.robot_driver.safety import GuardConfig, SafetyController
+from bunny_services.robot_driver.service import measured
+
+CONTROL_DT = 0.005
+DIGITS = ("index", "middle", "ring", "pinky", "thumb")
+
+
+@pytest.fixture
+def sim() -> MujocoSim:
+    s = MujocoSim(RobotDriverConfig(sim={"realtime": False, "viewer": False}))
+    s.connect()
+    yield s
+    s.disconnect()
+
+
+class Loop:
+    """What the service's control loop does, in simulated time."""
+
+    def __init__(self, sim: MujocoSim) -> None:
+        self.sim = sim
+        cfg = sim.config.safety
+        lim = {s: (v.arm.shrunk(cfg.limit_margin_rad), v.hand.shrunk(cfg.limit_margin_rad))
+               for s, v in sim.limits().items()}
+        self.safety = SafetyController(lim, GuardConfig(cfg.command_timeout_s))
+        self.safety.start(measured(sim.read_state()))
+        self.applied: list[dict[str, tuple[np.ndarray, np.ndarray]]] = []
+
+    def tick(self, arm: dict[str, np.ndarray] | None = None, hand: dict[str, np.ndarray] | None = None) -> None:
+        now = self.sim.time_s
+        for side, q in (arm or {}).items():
+            self.safety.sides[side].arm.command(q, now)
+        for side, q in (hand or {}).items():
+            self.safety.sides[side].hand.command(q, now)
+        applied = self.safety.tick(now, CONTROL_DT)
+        self.sim.apply({s: SideTargets(*a) for s, a in applied.items()})
+        self.applied.append(applied)
+        self.sim.advance(CONTROL_DT)
+
+
+def test_scene_has_both_arms_hands_objects_cameras_and_30_touch_sensors_per_hand(sim: MujocoSim) -> None:
+    m = sim.model
+    assert m.nu == 26 and m.ncam == 2 and m.opt.timestep <= 0.002  # physics >= 500 Hz
+    for obj in ("box", "cup", "toy"):
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body(obj).id]
+        assert geoms and all(m.geom_contype[g] == 1 and m.geom_conaffinity[g] == 1 for g in geoms)
+    touch = [i for i in range(m.nsensor) if m.sensor_type[i] == mujoco.mjtSensor.mjSENS_TOUCH]
+    assert len(touch) == 60
+    assert m.neq == 8  # the four-bar coupling of 4 fingers x 2 hands
+
+
+def test_a_commanded_joint_trajectory_is_tracked_within_one_degree(sim: MujocoSim) -> None:
+    loop = Loop(sim)
+    home = np.array(sim.sim.home_q_rad)
+    amp = np.array([0.3, 0.25, 0.3, 0.3, 0.4, 0.3, 0.5])
+    hand_final = np.array([0.8, 0.6, 0.4, 0.2, 0.7, -0.9])
+    for k in range(round(4.0 / CONTROL_DT)):
+        t = k * CONTROL_DT
+        a = min(t / 2.0, 1.0)  # slow ramp well under the speed caps, then hold
+        loop.tick({s: home + a * amp for s in ("left", "right")}, {s: a * hand_final for s in ("left", "right")})
+    for _ in range(round(1.0 / CONTROL_DT)):
+        loop.tick({s: home + amp for s in ("left", "right")}, {s: hand_final for s in ("left", "right")})
+    state = sim.read_state()
+    for side in ("left", "right"):
+        arm_err = np.degrees(np.abs(state[side].arm_q_rad - (home + amp)))
+        hand_err = np.degrees(np.abs(state[side].hand_active_q_rad - hand_final))
+        assert arm_err.max() <= 1.0, (side, arm_err)
+        assert hand_err.max() <= 1.0, (side, hand_err)
+        # the coupling: each PIP follows its MCP by the model's linear law (within the solver's softness)
+        q = state[side].hand_q_rad
+        for i in (2, 4, 6, 8):
+            assert abs(q[i + 1] - 1.05851325 * q[i]) < 0.02
+
+
+# ---------------------------------------------------------------------------- grasp
+def solve_ik(model: mujoco.MjModel, side: str, q0: np.ndarray, body: str, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Damped least squares on one arm for a body pose (test helper)."""
+    d = mujoco.MjData(model)
+    joints = [model.joint(n) for n in scene_names(side, ARM_JOINT_NAMES)]
+    qadr = [j.qposadr[0] for j in joints]
+    dadr = [j.dofadr[0] for j in joints]
+    rng = np.array([j.range for j in joints])
+    q, bid = np.array(q0, float), model.body(body).id
+    jp, jr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    for _ in range(200):
+        d.qpos[qadr] = q
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        Rb = d.xmat[bid].reshape(3, 3)
+        e = np.r_[p - d.xpos[bid], 0.5 * sum(np.cross(Rb[:, i], R[:, i]) for i in range(3))]
+        if np.linalg.norm(e) < 1e-7:
+            break
+        mujoco.mj_jacBody(model, d, jp, jr, bid)
+        J = np.r_[jp[:, dadr], jr[:, dadr]]
+        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), e), rng[:, 0] + 0.02, rng[:, 1] - 0.02)
+    assert np.linalg.norm(e) < 2e-3
+    return q
+
+
+def contacts_of(sim: MujocoSim, body: str) -> set[str]:
+    m, d = sim.model, sim.data
+    out = set()
+    for c in d.contact[: d.ncon]:
+        b1, b2 = m.body(m.geom_bodyid[c.geom1]).name, m.body(m.geom_bodyid[c.geom2]).name
+        if body in (b1, b2):
+            out.add(b2 if b1 == body else b1)
+    return out
+
+
+def test_a_scripted_grasp_of_the_box_gives_touch_on_the_fingers_that_touch_it_only(sim: MujocoSim) -> None:
+    m, d = sim.model, sim.data
+    box = d.body("box").xpos.copy()
+    # Palm down over the box, fingers pointing forward (+x): hand x = -y, y = -z, z = +x (world).
+    R = np.column_stack([[0, -1, 0], [0, 0, -1], [1, 0, 0]])
+    p_base = box - R @ np.array([-0.025, 0.039, 0.10])  # the box under the palm and index/middle
+    home = np.array(sim.sim.home_q_rad)
+    waypoints = [home]
+    for dz in (0.3, 0.15, 0.06, 0.0):  # above the box, then straight down
+        waypoints.append(solve_ik(m, "right", waypoints[-1], "right_base",
+                                  p_base + np.array([-0.05 * (dz > 0), 0, dz]), R))
+    left = SideTargets(home, np.zeros(6))
+    before = sim.read_state()["right"].fsr_counts
+    assert before.max() == 0
+    for qa, qb in itertools.pairwise(waypoints):
+        for a in np.linspace(0, 1, 40):
+            sim.apply({"right": SideTargets(qa + a * (qb - qa), np.zeros(6)), "left": left})
+            sim.advance(0.02)
+    assert np.linalg.norm(d.body("box").xpos - box) < 0.005  # the approach did not knock it
+    close = np.array([1.3, 1.3, 1.2, 1.2, 1.0, -0.5])  # all fingers close; the pinky misses the box
+    for a in np.linspace(0, 1, 50):
+        sim.apply({"right": SideTargets(waypoints[-1], a * close), "left": left})
+        sim.advance(0.02)
+    sim.advance(0.5)
+    counts = sim.read_state()["right"].fsr_counts.reshape(5, 6)
+    touching = contacts_of(sim, "box")
+    per_digit = dict(zip(DIGITS, counts.max(axis=1), strict=True))
+    assert per_digit["index"] > 100 and per_digit["middle"] > 100, (per_digit, touching)
+    assert "right_pinky_L2" not in touching and per_digit["pinky"] == 0, (per_digit, touching)
+    for digit, c in per_digit.items():  # a reading only where that digit's distal link touches the box
+        if c > 0:
+            assert f"right_{digit}_L2" in touching, (digit, per_digit, touching)
+    assert not any(b.startswith("right_") and b.endswith("L2") for b in contacts_of(sim, "world"))
+    assert sim.read_state()["left"].fsr_counts.max() == 0  # the other hand touches nothing
+
+
+def test_touch_zones_sit_on_the_palm_side_of_each_distal_link() -> None:
+    spec = mujoco.MjSpec.from_string(__import__("bunny.robots", fromlist=["build_mjcf"]).build_mjcf("bimanual"))
+    first = scene.fit_touch_zones(spec)
+    again = scene.fit_touch_zones(spec)
+    assert first["resized"] >= 48 and again["reflected"] == 0  # idempotent: a second pass moves nothing
+
+
+# ---------------------------------------------------------------------------- watchdog
+def test_when_commands_stop_the_arms_hold_within_100_ms_and_resume_without_a_step(sim: MujocoSim) -> None:
+    loop = Loop(sim)
+    home = np.array(sim.sim.home_q_rad)
+    sides = ("left", "right")
+    for _ in range(round(2.0 / CONTROL_DT)):  # soft start to home + offset
+        loop.tick({s: home + 0.1 for s in sides})
+    t_move = sim.time_s
+    while sim.time_s - t_move < 1.0:  # a moving stream: ~0.5 rad/s on every joint
+        t = sim.time_s - t_move
+        loop.tick({s: home + 0.1 + 0.5 * t for s in sides})
+    t_stop = sim.time_s
+    velocities, positions = [], []
+    while sim.time_s - t_stop < 0.6:  # silence
+        loop.tick()
+        st = sim.read_state()
+        velocities.append((sim.time_s - t_stop, max(np.abs(st[s].arm_dq_rad_s).max() for s in sides)))
+        positions.append(np.r_[st["left"].arm_q_rad, st["right"].arm_q_rad])
+    moving = velocities[0][1]
+    after_100ms = max(v for t, v in velocities if t >= 0.1)
+    after_200ms = max(v for t, v in velocities if t >= 0.2)
+    assert moving > 0.3  # it was moving at ~0.5 rad/s
+    assert after_100ms < 0.1 * moving and after_100ms < 0.05, after_100ms  # measured: 0.49 -> 0.035 rad/s
+    assert after_200ms < 0.005, after_200ms  # and still within 200 ms
+    drift = np.abs(positions[-1] - positions[round(0.2 / CONTROL_DT)]).max()
+    assert drift < 1e-3  # no drift while holding
+    assert all(g.arm.mode == "holding" for g in loop.safety.sides.values())
+    # commands resume 0.8 rad away: the applied target ramps at the velocity cap
+    n0 = len(loop.applied)
+    v_max = np.array(sim.config.safety.arm_v_max_rad_s)
+    for _ in range(round(1.0 / CONTROL_DT)):
+        loop.tick({s: home - 0.2 for s in sides})
+        st = sim.read_state()
+        for s in sides:
+            # the servo lags, then overshoots the ramp by up to ~22 % (measured) for a moment
+            assert np.all(np.abs(st[s].arm_dq_rad_s) <= np.minimum(v_max * 1.3, np.pi))
+    applied = np.array([[a[s][0] for s in sides] for a in loop.applied[n0 - 1:]])
+    steps = np.abs(np.diff(applied, axis=0))
+    assert np.all(steps <= v_max * CONTROL_DT + 1e-9)
+    assert steps.max() > 0.9 * v_max.min() * CONTROL_DT  # it did move, at the cap
+
+
+# ---------------------------------------------------------------------------- reset, objects
+def test_reset_places_objects_from_the_seed_on_the_table(sim: MujocoSim) -> None:
+    sim.reset(seed=5)
+    a = {n: sim.data.body(n).xpos.copy() for n in ("box", "cup", "toy")}
+    sim.advance(0.5)  # they rest on the table (z = 0 top), not fall through or fly away
+    for n, p in a.items():
+        now = sim.data.body(n).xpos
+        settle_m = 0.03 if n == "toy" else 0.01  # the toy may tip onto its ear
+        assert np.linalg.norm(now[:2] - p[:2]) < settle_m and now[2] > 0.0
+    sim.reset(seed=5)
+    assert all(np.allclose(sim.data.body(n).xpos, p) for n, p in a.items())
+    sim.reset(seed=6)
+    assert not np.allclose(sim.data.body("box").xpos, a["box"])
+    nominal = scene.object_poses(None)["box"][0]
+    sim.reset(None)
+    assert np.allclose(sim.data.body("box").xpos, nominal)
+
+
+# ---------------------------------------------------------------------------- cameras
+def test_offscreen_cameras_render_front_and_top_views_as_jpeg(sim: MujocoSim) -> None:
+    from PIL import Image
+
+    from bunny_services.robot_driver.camera import CameraRenderer, RenderError, encode_jpeg
+
+    try:
+        renderer = CameraRenderer(sim.model, 160, 120, "egl")
+    except RenderError as exc:
+        try:
+            renderer = CameraRenderer(sim.model, 160, 120, "osmesa")
+        except RenderError:
+            pytest.skip(f"no offscreen GL backend (EGL or OSMesa) on this machine: {exc}")
+    try:
+        images = {}
+        for name in scene.CAMERA_NAMES:
+            renderer.update(sim.data, name)
+            rgb = renderer.render()
+            assert rgb.shape == (120, 160, 3) and rgb.std() > 5  # a picture, not a blank frame
+            jpeg = encode_jpeg(rgb, 80)
+            assert jpeg[:2] == b"\xff\xd8"
+            images[name] = np.asarray(Image.open(io.BytesIO(jpeg)))
+        assert np.abs(images["front"].astype(int) - images["top"].astype(int)).mean() > 5  # two views
+    finally:
+        renderer.close()
