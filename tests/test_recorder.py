@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bunny import keys
+from bunny import jsonform, keys
 from bunny.codec import encode
 from bunny.messages import (
     ArmJointCommand,
@@ -29,7 +29,6 @@ from bunny.messages import (
 )
 from bunny.service import ServiceThread
 from bunny.testing import InProcessRouter
-from bunny_services.recorder import jsonform
 from bunny_services.recorder.config import RecorderConfig
 from bunny_services.recorder.episode_file import read_episode
 from bunny_services.recorder.episodes import EpisodeManager

@@ -86,8 +86,10 @@ def test_bad_commands_are_rejected_counted_and_move_nothing(router: InProcessRou
     hand = c.publisher(keys.hand_command("left"), HandJointCommand)
     arm_wrong_side = c.publisher(keys.arm_command("left"), ArmJointCommand)
     with ServiceThread(RobotDriver, config(router)):
-        for _ in range(20):
+        for _ in range(10):  # alone, slower than the 200 Hz loop reads its ring of one
             c.session.put(keys.arm_command("left"), b"\x93garbage")  # not a message (NaN cannot even be encoded)
+            time.sleep(0.02)
+        for _ in range(20):
             hand.put(HandJointCommand(side="left", stamp_ns=time.time_ns(), q_active_rad=np.zeros(5),
                                       q_full_rad=np.zeros(10)))
             arm_wrong_side.put(ArmJointCommand(side="right", stamp_ns=time.time_ns(), q_rad=HOME + 0.3))
@@ -97,7 +99,7 @@ def test_bad_commands_are_rejected_counted_and_move_nothing(router: InProcessRou
     counters = stats[-1][1].counters
     assert counters["rejected/left/hand/shape"] >= 10
     assert counters["rejected/left/arm/side_mismatch"] >= 10
-    assert counters[f"rejected/{keys.arm_command('left')}"] >= 1  # the codec's count (a ring of one drops some unread)
+    assert counters[f"rejected/{keys.arm_command('left')}"] >= 5  # the codec's count (a ring of one may skip some)
     assert all(np.allclose(m.q_rad, applied[0][1].q_rad) for _, m in applied)  # held still throughout
 
 

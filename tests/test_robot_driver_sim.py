@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from bunny.robots import ARM_JOINT_NAMES, scene_names
+from bunny.robots import ARM_JOINT_NAMES, build_mjcf, scene_names
 from bunny_services.robot_driver import scene
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.drivers.base import SideTargets
@@ -160,11 +160,11 @@ def test_a_scripted_grasp_of_the_box_gives_touch_on_the_fingers_that_touch_it_on
     assert sim.read_state()["left"].fsr_counts.max() == 0  # the other hand touches nothing
 
 
-def test_touch_zones_sit_on_the_palm_side_of_each_distal_link() -> None:
-    spec = mujoco.MjSpec.from_string(__import__("bunny.robots", fromlist=["build_mjcf"]).build_mjcf("bimanual"))
+def test_touch_zones_reach_past_the_distal_capsule_surface_once() -> None:
+    spec = mujoco.MjSpec.from_string(build_mjcf("bimanual"))
     first = scene.fit_touch_zones(spec)
     again = scene.fit_touch_zones(spec)
-    assert first["resized"] >= 48 and again["reflected"] == 0  # idempotent: a second pass moves nothing
+    assert first >= 48 and again == 0  # idempotent: a second pass changes nothing
 
 
 # ---------------------------------------------------------------------------- watchdog

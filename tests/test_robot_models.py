@@ -290,11 +290,36 @@ def test_published_names_and_orders():
         assert pm.existFrame(n), n
 
 
-def test_published_fsr_positions_are_kept_in_the_right_hand():
+def test_fsr_sites_are_the_published_positions_mirrored_onto_the_finger_pads():
+    """Published positions lie on the back of our distal links; the model puts each on the pad
+    (the side the digit closes towards), at the same distance from the link axis."""
+    from bunny.robots import description as d
+
     m = load_mujoco("hand", "right")
-    assert np.allclose(m.site("index_fsr5").pos, [0.03704, -0.01785, 0.0])
-    assert np.allclose(m.site("pinky_fsr3").pos, [0.01472, -0.01100, -0.00435])
-    assert np.allclose(m.site("thumb_fsr4").pos, [0.03888, 0.01200, 0.01244])
+    data = mujoco.MjData(m)
+    for digit, published in (("index", d._FINGER_FSR_PUBLISHED), ("thumb", d._THUMB_FSR_PUBLISHED)):
+        body = m.body(f"{digit}_L2")
+        geom = next(g for g in range(m.ngeom) if m.geom_bodyid[g] == body.id)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.geom_quat[geom])
+        axis, centre = R.reshape(3, 3)[:, 2], m.geom_pos[geom]
+
+        def dist_to_axis(p: np.ndarray, centre: np.ndarray = centre, axis: np.ndarray = axis) -> float:
+            v = p - centre
+            return float(np.linalg.norm(v - (v @ axis) * axis))
+
+        for k, p_pub in enumerate(published):
+            site = m.site(f"{digit}_fsr{k}").pos
+            assert dist_to_axis(site) == pytest.approx(dist_to_axis(np.array(p_pub)), abs=1e-5)
+        # closing the digit moves its pad sensors towards where they face: into the palm
+        mujoco.mj_forward(m, data)
+        tip0 = data.site_xpos[m.site(f"{digit}_tip").id].copy()
+        fsr0 = data.site_xpos[m.site(f"{digit}_fsr1").id].copy()
+        joint = "thumb_q2" if digit == "thumb" else f"{digit}_q1"
+        data.qpos[m.joint(joint).qposadr[0]] += 0.05
+        mujoco.mj_forward(m, data)
+        closing = data.site_xpos[m.site(f"{digit}_tip").id] - tip0
+        assert (fsr0 - tip0) @ closing > 0, digit
     # thumb sensor 5 is an estimate: next to the others, further towards the tip
     others = np.array([m.site(f"thumb_fsr{k}").pos for k in range(5)])
     p5 = m.site("thumb_fsr5").pos

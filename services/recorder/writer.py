@@ -29,8 +29,8 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from bunny import jsonform
 from bunny.messages import Message
-from bunny_services.recorder import jsonform
 from bunny_services.recorder.foxglove import FoxgloveConverter, schema_of
 
 log = logging.getLogger("bunny.recorder.writer")

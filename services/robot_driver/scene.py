@@ -14,12 +14,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from bunny.robots import FINGERTIP_NAMES, FSR_SITE_NAMES, build_mjcf, scene_names
+from bunny.robots import FSR_SITE_NAMES, build_mjcf, scene_names
 
 DIGITS: tuple[str, ...] = ("index", "middle", "ring", "pinky", "thumb")  # FSR wire order
-#: The joint that flexes each digit's distal link (the thumb's flexor is q2).
-_FLEX_JOINT = {"index": "index_q1", "middle": "middle_q1", "ring": "ring_q1", "pinky": "pinky_q1",
-               "thumb": "thumb_q2"}
 
 #: Nominal object positions on the table top (world x, y in m) and yaw (rad); z is set from the
 #: object's size so it rests on the table (top at z = 0).
@@ -62,35 +59,20 @@ def _add_object_geoms(body: mujoco.MjsBody, name: str) -> None:
         raise ValueError(name)
 
 
-def fit_touch_zones(spec: mujoco.MjSpec, margin_m: float = 0.002) -> dict[str, int]:
-    """Make every FSR site a touch zone on the *palm* side of its link that reaches the surface.
+def fit_touch_zones(spec: mujoco.MjSpec, margin_m: float = 0.002) -> int:
+    """Grow every FSR site so its touch zone reaches ``margin_m`` past the distal capsule surface.
 
-    A MuJoCo touch sensor only counts contacts whose point lies inside its site. The published
-    sensor positions sit ~3.6 mm inside the distal capsule (a 4 mm site barely breaks its
-    surface), and in the shared model they lie on the side the digit does *not* flex towards
-    (the back of the finger; see README "Touch zones"). For each site this reflects its offset
-    from the capsule axis to the flexion side when it points the other way, and grows its radius
-    to ``margin_m`` beyond the capsule surface. Idempotent: a site already on the palm side is
-    only resized. Returns how many sites were reflected and resized.
+    A MuJoCo touch sensor only counts contacts whose point lies inside its site, and the
+    published sensor positions sit a few mm inside our capsules (the real fingers are not
+    capsules). Positions stay as the shared model has them (on the finger pads). Idempotent;
+    returns how many sites were enlarged.
     """
     model = spec.compile()
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    reflected = resized = 0
+    resized = 0
     for side in ("left", "right"):
         prefix = scene_names(side, ("",))[0]
-        for digit, tip in zip(DIGITS, (*FINGERTIP_NAMES[:4], FINGERTIP_NAMES[4]), strict=True):
+        for digit in DIGITS:
             body = model.body(f"{prefix}{digit}_L2")
-            R_world_body = data.xmat[body.id].reshape(3, 3).copy()
-            # Flexion direction in the link frame: how the tip moves when the digit closes a bit.
-            tip_site = model.site(f"{prefix}{tip}")
-            p0 = data.site_xpos[tip_site.id].copy()
-            adr = model.joint(f"{prefix}{_FLEX_JOINT[digit]}").qposadr[0]
-            data.qpos[adr] += 0.05
-            mujoco.mj_kinematics(model, data)
-            flex = R_world_body.T @ (data.site_xpos[tip_site.id] - p0)
-            data.qpos[adr] -= 0.05
-            mujoco.mj_kinematics(model, data)
             geom = next(g for g in range(model.ngeom) if model.geom_bodyid[g] == body.id)
             radius = float(model.geom_size[geom, 0])
             half_len = float(model.geom_size[geom, 1])
@@ -98,23 +80,17 @@ def fit_touch_zones(spec: mujoco.MjSpec, margin_m: float = 0.002) -> dict[str, i
             axis = np.zeros(9)
             mujoco.mju_quat2Mat(axis, model.geom_quat[geom])
             axis = axis.reshape(3, 3)[:, 2]
-            u = flex - (flex @ axis) * axis
-            u /= np.linalg.norm(u)
             for k in range(6):
                 site = spec.site(f"{prefix}{digit}_fsr{k}")
                 pos = np.array(site.pos, dtype=np.float64)
                 t = np.clip((pos - centre) @ axis, -half_len, half_len)
-                offset = pos - (centre + t * axis)
-                if offset @ u < 0:
-                    offset -= 2 * (offset @ u) * u
-                    reflected += 1
-                site.pos = centre + t * axis + offset
-                size = max(float(site.size[0]), radius - float(np.linalg.norm(offset)) + margin_m)
+                depth = radius - float(np.linalg.norm(pos - (centre + t * axis)))
+                size = max(float(site.size[0]), depth + margin_m)
                 if size > site.size[0] + 1e-9:
                     resized += 1
                 site.size = [size, 0.0, 0.0]
     assert len(FSR_SITE_NAMES) == 30
-    return {"reflected": reflected, "resized": resized}
+    return resized
 
 
 def build_scene_spec(touch_margin_m: float = 0.002) -> mujoco.MjSpec:

@@ -486,7 +486,7 @@ _THUMB: dict[Side, dict[str, tuple[Vec3, Vec3] | Vec3]] = {
 # fingers faces the fingertip. Thumb index 5 is NOT published: our estimate is the centroid of
 # sensors 0-2 plus half the step from the proximal pair (3, 4) to the distal row (0-2), the same
 # layout as the fingers' sensor 5 (i.e. further towards the tip).
-FINGER_FSR_POS_M: tuple[Vec3, ...] = (
+_FINGER_FSR_PUBLISHED: tuple[Vec3, ...] = (
     (0.02936, -0.01697, -0.00435),
     (0.02961, -0.01394, 0.0),
     (0.02936, -0.01697, 0.00435),
@@ -510,7 +510,33 @@ def _thumb_fsr5_estimate() -> Vec3:
     return (round(float(p[0]), 5), round(float(p[1]), 5), round(float(p[2]), 5))
 
 
-THUMB_FSR_POS_M: tuple[Vec3, ...] = (*_THUMB_FSR_PUBLISHED, _thumb_fsr5_estimate())
+def _onto_flexion_side(points: tuple[Vec3, ...], axis_from: Vec3, axis_to: Vec3, tip: Vec3) -> tuple[Vec3, ...]:
+    """Reflect sensor positions about the distal link's axis onto the side the digit closes to.
+
+    The published FSR positions lie on the back of our distal links (the side opposite to
+    where positive flexion moves the tip) for every digit: the sources' link frames differ in
+    the sign of that axis. Sensors sit on the finger pads, so each offset from the capsule axis
+    that points away from the flexion direction ``u`` is mirrored (``p - 2 ((p - c) . u) u``).
+    """
+    c, tip_v = np.array(axis_from), np.array(tip)
+    axis = np.array(axis_to) - c
+    axis /= np.linalg.norm(axis)
+    flex = np.cross([0.0, 0.0, 1.0], tip_v)  # tip velocity of a positive rotation about local z
+    u = flex - (flex @ axis) * axis
+    u /= np.linalg.norm(u)
+    out = []
+    for p in points:
+        v = np.array(p)
+        along_u = (v - c) @ u
+        if along_u < 0:
+            v = v - 2 * along_u * u
+        out.append(tuple(round(float(x), 6) for x in v))
+    return tuple(out)
+
+
+THUMB_FSR_POS_M: tuple[Vec3, ...] = _onto_flexion_side(
+    (*_THUMB_FSR_PUBLISHED, _thumb_fsr5_estimate()),
+    tuple(0.2 * x for x in _THUMB["right"]["tip"]), _THUMB["right"]["tip"], _THUMB["right"]["tip"])
 
 # Geometry (right hand, link frames). Fingers ~9 mm radius (clear of each other at q = 0);
 # the thumb L2 capsule starts 20 % along so it does not touch the palm at rest.
@@ -519,6 +545,9 @@ THUMB_RADIUS_M = 0.0115
 _PALM_HALF_M: Vec3 = (0.042, 0.016, 0.046)
 _PALM_CENTER_M: Vec3 = (0.0, -0.004, 0.048)
 _FINGER_L2_CAPSULE = Capsule((0.0, 0.0, 0.0), (0.0315541, -0.0124, 0.0), FINGER_RADIUS_M)
+# Right-hand finger FSR positions (m) in *_L2 (all four fingers alike), on the pad side.
+FINGER_FSR_POS_M: tuple[Vec3, ...] = _onto_flexion_side(
+    _FINGER_FSR_PUBLISHED, _FINGER_L2_CAPSULE.from_m, _FINGER_L2_CAPSULE.to_m, FINGER_TIP_POS_M)
 
 # Masses (kg): estimates summing to ~0.49 kg (published weight of the large hand).
 HAND_MASSES_KG: dict[str, float] = {

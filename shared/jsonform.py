@@ -1,4 +1,5 @@
-"""The JSON form of every bus message, as the recorder writes it (Foxglove decodes JSON, not msgpack).
+"""The JSON form of every bus message: what the recorder writes (Foxglove decodes JSON, not msgpack)
+and what every reader of a recording (replay, export) decodes.
 
 The wire form keeps numpy arrays as ``{dtype, shape, data}`` maps of raw bytes; Foxglove could
 neither plot nor index those. The JSON form writes every array as nested lists of numbers

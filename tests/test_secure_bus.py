@@ -1,0 +1,201 @@
+"""The secure bus (deploy/zenoh/secure-*.json5): mutual TLS and access control by identity.
+
+A real router process (`bunny router` with the shipped secure-router.json5) on a loopback TLS
+port, certificates made at run time by the shipped deploy/secure/make-test-certs.sh, and the
+real robot-driver (MuJoCo) as the thing that must never apply a command from the wrong identity.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bunny import keys
+from bunny.bus import CONTROL, Bus, BusConfig, BusError, Received
+from bunny.messages import ArmJointCommand, JointState, ServiceStats
+from bunny.testing import ServiceProcess, free_tcp_port
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+CERT_DIR_IN_CONFIGS = "/etc/bunny/tls/"
+IDENTITIES = ["robot-driver", "arm-control", "hand-retarget", "recorder", "monitor", "intruder"]
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for test certificates")
+
+
+def make_certs(out: Path, *names: str) -> None:
+    subprocess.run(["bash", str(DEPLOY / "secure" / "make-test-certs.sh"), str(out), *names],
+                   check=True, capture_output=True, timeout=60)
+
+
+def render(template: str, cert_dir: Path, identity: str | None, out: Path) -> Path:
+    """The shipped config with its certificate paths pointing at ``cert_dir`` (as a mount would)."""
+    text = (DEPLOY / "zenoh" / template).read_text()
+    if identity is not None:
+        text = text.replace(f"{CERT_DIR_IN_CONFIGS}client.", f"{cert_dir}/{identity}.")
+    text = text.replace(CERT_DIR_IN_CONFIGS, f"{cert_dir}/")
+    out.write_text(text)
+    return out
+
+
+class SecureBus:
+    """The secure router on a free loopback port, and client configs per identity."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.certs = root / "tls"
+        self.port = free_tcp_port()
+        # The name in the router certificate is verified: connect by "localhost".
+        self.endpoint = f"tls/localhost:{self.port}"
+
+    def client_config(self, identity: str | None) -> Path:
+        name = identity or "no-certificate"
+        return render("secure-client.json5", self.certs, identity, self.root / f"client-{name}.json5")
+
+    def open(self, identity: str | None, *, timeout_s: float = 3.0) -> Bus:
+        path = self.client_config(identity)
+        return Bus.open(BusConfig(zenoh_config=str(path), connect=[self.endpoint], open_timeout_s=timeout_s),
+                        name=f"test-{identity}")
+
+    def service_args(self, identity: str) -> list[str]:
+        return ["--connect", self.endpoint, "--set", f"bus.zenoh_config={self.client_config(identity)}",
+                "--set", f"instance=test-{identity}"]
+
+
+@pytest.fixture(scope="module")
+def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureBus]:
+    bus = SecureBus(tmp_path_factory.mktemp("secure"))
+    make_certs(bus.certs, *IDENTITIES)
+    config = render("secure-router.json5", bus.certs, None, bus.root / "router.json5")
+    args = ["router", "--listen", f"tls/127.0.0.1:{bus.port}", "--set", f"bus.zenoh_config={config}"]
+    with ServiceProcess(args) as router:
+        _wait_until_joinable(bus, router)
+        yield bus
+
+
+def _wait_until_joinable(bus: SecureBus, router: ServiceProcess) -> None:
+    deadline = time.monotonic() + 15.0
+    while True:
+        assert router.proc.poll() is None, f"router exited: {router.stderr_tail()}"
+        try:
+            bus.open("monitor", timeout_s=1.0).close()
+            return
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+
+
+def collect(bus: Bus, key: str, cls: type, into: list | None = None) -> list[Received]:
+    got: list[Received] = [] if into is None else into
+    bus.subscribe(key, cls, got.append)
+    return got
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------- who may join
+def test_a_member_identity_joins_and_exchanges_data(secure: SecureBus) -> None:
+    with secure.open("monitor") as observer, secure.open("robot-driver") as robot:
+        states = collect(observer, keys.joint_state("left"), JointState)
+        time.sleep(0.3)
+        pub = robot.publisher(keys.joint_state("left"), JointState)
+        z7, z10 = np.zeros(7), np.zeros(10)
+        for seq in range(5):
+            pub.put(JointState(side="left", stamp_ns=time.time_ns(), seq=seq, arm_q_rad=z7, arm_dq_rad_s=z7,
+                               arm_effort_nm=z7, hand_q_rad=z10, hand_dq_rad_s=z10, hand_effort=z10))
+        wait_for(lambda: len(states) == 5, 3.0)
+
+
+def test_a_session_without_a_client_certificate_cannot_connect(secure: SecureBus) -> None:
+    path = secure.root / "no-cert.json5"
+    text = secure.client_config(None).read_text()
+    # The shipped client config minus its identity: a TLS client that trusts the CA, no certificate.
+    lines = [ln for ln in text.splitlines() if "connect_private_key" not in ln
+             and "connect_certificate" not in ln and "enable_mtls" not in ln]
+    path.write_text("\n".join(lines))
+    with pytest.raises(BusError):
+        Bus.open(BusConfig(zenoh_config=str(path), connect=[secure.endpoint], open_timeout_s=2.0), "anon")
+
+
+def test_a_certificate_from_another_authority_cannot_connect(secure: SecureBus, tmp_path: Path) -> None:
+    forged = tmp_path / "forged"
+    make_certs(forged, "arm-control")  # same CN, a CA the router does not trust
+    config = render("secure-client.json5", forged, "arm-control", tmp_path / "forged.json5")
+    # ... and trusting the real CA, so only the client certificate is wrong.
+    config.write_text(config.read_text().replace(f"{forged}/ca.pem", f"{secure.certs}/ca.pem"))
+    with pytest.raises(BusError):
+        Bus.open(BusConfig(zenoh_config=str(config), connect=[secure.endpoint], open_timeout_s=2.0), "forged")
+
+
+def test_plain_tcp_to_the_secure_router_cannot_connect(secure: SecureBus) -> None:
+    with pytest.raises(BusError):
+        Bus.open(BusConfig(connect=[f"tcp/127.0.0.1:{secure.port}"], open_timeout_s=2.0), "plain")
+
+
+def test_a_valid_certificate_that_no_policy_names_sees_nothing(secure: SecureBus) -> None:
+    """CN=intruder holds a certificate from the bus's own CA: it connects, and nothing flows."""
+    with secure.open("robot-driver") as robot, secure.open("intruder") as intruder, \
+            secure.open("monitor") as observer:
+        seen_by_intruder = collect(intruder, keys.joint_state("left"), JointState)
+        seen_by_monitor = collect(observer, keys.joint_state("left"), JointState)
+        time.sleep(0.3)
+        pub = robot.publisher(keys.joint_state("left"), JointState)
+        z7, z10 = np.zeros(7), np.zeros(10)
+        for seq in range(10):
+            pub.put(JointState(side="left", stamp_ns=time.time_ns(), seq=seq, arm_q_rad=z7, arm_dq_rad_s=z7,
+                               arm_effort_nm=z7, hand_q_rad=z10, hand_dq_rad_s=z10, hand_effort=z10))
+        wait_for(lambda: len(seen_by_monitor) == 10, 3.0)
+        time.sleep(0.2)
+        assert seen_by_intruder == []
+
+
+# --------------------------------------------------------------------------- who may command
+def test_only_the_arm_control_identity_gets_an_arm_command_applied(secure: SecureBus) -> None:
+    args = ["robot-driver", *secure.service_args("robot-driver"), "--set", "sim.viewer=off",
+            "--set", "sides=[left]", "--set", "stats_period_s=0.25"]
+    with secure.open("monitor") as observer, ServiceProcess(args) as driver:
+        applied = collect(observer, keys.applied_arm_command("left"), ArmJointCommand)
+        stats = collect(observer, keys.stats("robot-driver", "test-robot-driver"), ServiceStats)
+        wait_for(lambda: len(applied) >= 20 or driver.proc.poll() is not None, 30.0)
+        assert driver.proc.poll() is None, driver.stderr_tail()
+        q_home = applied[-1].msg.q_rad.copy()
+        target = q_home + np.array([0.3, 0, 0, 0, 0, 0, 0])
+
+        def command_for(seconds: float, bus: Bus) -> None:
+            pub = bus.publisher(keys.arm_command("left"), ArmJointCommand, qos=CONTROL)
+            t_end = time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                pub.put(ArmJointCommand(side="left", stamp_ns=time.time_ns(), q_rad=target))
+                time.sleep(0.01)
+
+        # Members that may not command (the recorder), and a stranger (intruder): not applied.
+        for identity in ("recorder", "intruder"):
+            with secure.open(identity) as impostor:
+                time.sleep(0.3)
+                mark = len(applied)
+                command_for(1.0, impostor)
+                moved = max(float(np.max(np.abs(r.msg.q_rad - q_home))) for r in applied[mark:])
+                assert len(applied) - mark >= 20 and moved < 1e-6, identity
+        wait_for(lambda: len(stats) >= 2, 3.0)
+        received = stats[-1].msg.counters.get(f"received/{keys.arm_command('left')}", 0)
+        assert received == 0, "a denied command reached robot-driver's process"
+
+        # arm-control's identity: the same command is applied (ramping at the speed cap).
+        with secure.open("arm-control") as arm_control:
+            time.sleep(0.3)
+            mark = len(applied)
+            command_for(1.0, arm_control)
+            moved = max(float(r.msg.q_rad[0] - q_home[0]) for r in applied[mark:])
+            assert moved > 0.05
+        code, _ = driver.terminate()
+        assert code == 0
