@@ -24,7 +24,8 @@ SERVICES = {
     "recorder": ("bunny_services.recorder.service", "every stream -> MCAP episodes that open in Foxglove"),
 }
 TOOLS = {
-    "demo": ("bunny_services.demo", "start the router and every service that exists, exercise the bus, print a summary"),
+    "demo": ("bunny_services.demo", "the whole pipeline in simulation, recorded, with a summary"),
+    "up": ("bunny_services.up", "run the services as supervised processes (restarted with backoff)"),
     "bench": ("bunny.bench", "benchmarks: 'bunny bench codec' and 'bunny bench bus'"),
     "schemas": ("bunny.schemagen", "regenerate schemas/ (JSON Schemas and the key table) or --check them"),
     "models": ("bunny.robots.export", "export the generated robot models (MJCF, URDF), or list them"),

@@ -1,0 +1,185 @@
+"""``bunny up``: the services as separate processes, supervised.
+
+A service that exits on its own is restarted with exponential backoff (reported on stderr and
+counted); SIGINT/SIGTERM stop every process in reverse start order (SIGTERM, then SIGKILL after
+a grace period). The restart policy is pure logic (:class:`RestartPolicy`); :class:`Supervisor`
+owns the processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from bunny.logs import fields, setup_logging
+
+log = logging.getLogger("bunny.up")
+
+#: Start order: the router first, the robot before anything that commands it.
+STACK = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver", "recorder")
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One supervised program: ``command`` is a full argv (a bunny service or any helper)."""
+
+    name: str
+    command: tuple[str, ...]
+
+    @classmethod
+    def bunny(cls, name: str, *args: str) -> ProcessSpec:
+        return cls(name, (sys.executable, "-m", "bunny_services.cli", name, *args))
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """Backoff after a crash: ``initial_s`` doubling up to ``max_s``; a run that lasted
+    ``stable_after_s`` counts as healthy and resets the backoff."""
+
+    initial_s: float = 0.5
+    max_s: float = 10.0
+    stable_after_s: float = 30.0
+
+    def delay_s(self, consecutive_failures: int) -> float:
+        return min(self.max_s, self.initial_s * 2 ** max(0, consecutive_failures - 1))
+
+    def failures_after(self, previous_failures: int, ran_for_s: float) -> int:
+        return 1 if ran_for_s >= self.stable_after_s else previous_failures + 1
+
+
+@dataclass
+class _Child:
+    spec: ProcessSpec
+    proc: subprocess.Popen[bytes] | None = None
+    started_at: float = 0.0
+    failures: int = 0
+    restart_at: float | None = None
+    restarts: int = 0
+    exit_codes: list[int] = field(default_factory=list)
+
+
+class Supervisor:
+    def __init__(self, specs: Sequence[ProcessSpec], policy: RestartPolicy = RestartPolicy(), *,
+                 env: dict[str, str] | None = None, stop_grace_s: float = 5.0) -> None:
+        self.policy = policy
+        self.stop_grace_s = stop_grace_s
+        self._env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self._children = [_Child(s) for s in specs]
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        for child in self._children:
+            self._spawn(child)
+
+    def poll(self) -> None:
+        """Notice exits and do due restarts (call it a few times a second)."""
+        now = time.monotonic()
+        with self._lock:
+            for child in self._children:
+                if child.proc is not None and (code := child.proc.poll()) is not None:
+                    ran_for = now - child.started_at
+                    child.failures = self.policy.failures_after(child.failures, ran_for)
+                    child.exit_codes.append(code)
+                    delay = self.policy.delay_s(child.failures)
+                    child.proc, child.restart_at = None, now + delay
+                    log.warning("%s exited (code %s after %.1f s); restarting in %.1f s",
+                                child.spec.name, code, ran_for, delay,
+                                extra=fields(service=child.spec.name, code=code, restart_in_s=delay))
+                elif child.proc is None and child.restart_at is not None and now >= child.restart_at:
+                    child.restarts += 1
+                    self._spawn(child)
+
+    def pids(self) -> dict[str, int | None]:
+        with self._lock:
+            return {c.spec.name: (c.proc.pid if c.proc else None) for c in self._children}
+
+    def restarts(self) -> dict[str, int]:
+        with self._lock:
+            return {c.spec.name: c.restarts for c in self._children}
+
+    def stop(self) -> dict[str, int | None]:
+        """SIGTERM in reverse order, SIGKILL whatever is left after the grace period."""
+        with self._lock:
+            running = [c for c in reversed(self._children) if c.proc is not None]
+            for child in running:
+                child.restart_at = None
+                child.proc.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+            deadline = time.monotonic() + self.stop_grace_s
+            codes: dict[str, int | None] = {}
+            for child in running:
+                assert child.proc is not None
+                try:
+                    codes[child.spec.name] = child.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.error("%s ignored SIGTERM for %.0f s: killing it", child.spec.name, self.stop_grace_s)
+                    child.proc.kill()
+                    codes[child.spec.name] = child.proc.wait()
+                child.proc = None
+            for child in self._children:
+                child.restart_at = None
+        return codes
+
+    def _spawn(self, child: _Child) -> None:
+        child.proc = subprocess.Popen(child.spec.command, env=self._env)
+        child.started_at, child.restart_at = time.monotonic(), None
+        log.info("started %s (pid %d)", child.spec.name, child.proc.pid,
+                 extra=fields(service=child.spec.name, pid=child.proc.pid))
+
+
+def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, list[str]]) -> list[ProcessSpec]:
+    """The processes of ``names`` (in STACK order), all joined to ``endpoint``."""
+    specs = []
+    for name in [n for n in STACK if n in names] + [n for n in names if n not in STACK]:
+        extra = [a for kv in sets.get(name, []) for a in ("--set", kv)]
+        if name == "router":
+            if router:
+                specs.append(ProcessSpec.bunny("router", "--listen", endpoint, *extra))
+        else:
+            specs.append(ProcessSpec.bunny(name, "--connect", endpoint, *extra))
+    return specs
+
+
+def _parse_sets(items: Sequence[str]) -> dict[str, list[str]]:
+    sets: dict[str, list[str]] = {}
+    for item in items:
+        name, sep, kv = item.partition(":")
+        if not sep or "=" not in kv:
+            raise SystemExit(f"bunny up: --set-for wants SERVICE:KEY=VALUE, got {item!r}")
+        sets.setdefault(name, []).append(kv)
+    return sets
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bunny up", description=__doc__.splitlines()[0])
+    parser.add_argument("--endpoint", default="tcp/127.0.0.1:7447",
+                        help="the router's endpoint (it listens there unless --no-router)")
+    parser.add_argument("--no-router", action="store_true", help="use a router that runs elsewhere")
+    parser.add_argument("--only", help=f"comma-separated services (default: {','.join(STACK)})")
+    parser.add_argument("--without", default="", help="comma-separated services to leave out")
+    parser.add_argument("--with", dest="extra", default="",
+                        help="extra commands to supervise, e.g. visionpro-sim, monitor")
+    parser.add_argument("--set-for", action="append", default=[], metavar="SERVICE:KEY=VALUE",
+                        help="a setting for one service, e.g. arm-control:solver.codegen=false")
+    parser.add_argument("--log-format", choices=["text", "json"], default="text")
+    args = parser.parse_args(argv)
+    setup_logging("info", args.log_format)
+    names = args.only.split(",") if args.only else list(STACK)
+    names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
+    sup = Supervisor(stack(args.endpoint, names, router=not args.no_router, sets=_parse_sets(args.set_for)))
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    sup.start()
+    while not stop.wait(0.2):
+        sup.poll()
+    codes = sup.stop()
+    log.info("stopped: %s; restarts: %s", codes, sup.restarts())
+    return 0 if all(c in (0, -signal.SIGTERM) for c in codes.values()) else 1

@@ -1,0 +1,123 @@
+"""`bunny up`: services as supervised processes; faults survived (kill -9, router restart)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from bunny import keys
+from bunny.bus import Bus, BusConfig
+from bunny.messages import JointState
+from bunny.testing import free_tcp_port
+from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, stack
+
+
+def test_restart_backoff_doubles_to_its_cap_and_a_long_healthy_run_resets_it() -> None:
+    p = RestartPolicy(initial_s=0.5, max_s=4.0, stable_after_s=30.0)
+    assert [p.delay_s(n) for n in (1, 2, 3, 4, 5)] == [0.5, 1.0, 2.0, 4.0, 4.0]
+    assert p.failures_after(3, ran_for_s=2.0) == 4  # crash loop: back off further
+    assert p.failures_after(3, ran_for_s=60.0) == 1  # it ran fine for a while: start over
+
+
+def test_the_stack_starts_the_router_first_and_joins_everyone_to_it() -> None:
+    specs = stack("tcp/127.0.0.1:1", ["recorder", "router", "robot-driver"], router=True,
+                  sets={"robot-driver": ["sim.realtime=true"]})
+    assert [s.name for s in specs] == ["router", "robot-driver", "recorder"]
+    assert specs[0].command[-2:] == ("--listen", "tcp/127.0.0.1:1")
+    assert specs[1].command[-4:] == ("--connect", "tcp/127.0.0.1:1", "--set", "sim.realtime=true")
+
+
+def _wait(predicate, timeout_s: float) -> float:  # type: ignore[no-untyped-def]
+    t0 = time.monotonic()
+    while not predicate():
+        if time.monotonic() - t0 > timeout_s:
+            raise TimeoutError("condition not reached")
+        time.sleep(0.02)
+    return time.monotonic() - t0
+
+
+@pytest.fixture
+def supervised():  # type: ignore[no-untyped-def]
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    specs = stack(endpoint, ["router", "robot-driver", "monitor"], router=True, sets={})
+    sup = Supervisor(specs, RestartPolicy(initial_s=0.2, max_s=1.0))
+    sup.start()
+    bus = Bus.open(BusConfig(connect=[endpoint], open_timeout_s=10), "test")
+    states: list[float] = []
+    bus.subscribe(keys.joint_state("left"), JointState, lambda r: states.append(time.monotonic()))
+    alive: set[str] = set()
+    bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else alive.discard(k.split("/")[2]))
+    stop_polling = threading.Event()
+
+    def poll() -> None:
+        while not stop_polling.wait(0.05):
+            sup.poll()
+
+    poller = threading.Thread(target=poll, daemon=True)
+    poller.start()
+    try:
+        _wait(lambda: {"router", "robot-driver", "monitor"} <= alive and len(states) > 10, 60)
+        yield sup, states, alive
+    finally:
+        stop_polling.set()
+        poller.join()
+        bus.close()
+        codes = sup.stop()
+        assert all(c == 0 for c in codes.values()), codes  # every service stopped cleanly on SIGTERM
+
+
+def test_kill_9_of_one_service_restarts_it_and_the_others_keep_running(supervised) -> None:  # type: ignore[no-untyped-def]
+    sup, states, alive = supervised
+    before = sup.pids()
+    os.kill(before["monitor"], signal.SIGKILL)
+    _wait(lambda: sup.pids()["monitor"] not in (None, before["monitor"]), 10)
+    _wait(lambda: "monitor" in alive, 20)
+    after = sup.pids()
+    assert after["router"] == before["router"] and after["robot-driver"] == before["robot-driver"]
+    assert sup.restarts()["monitor"] == 1
+    n = len(states)
+    _wait(lambda: len(states) > n + 50, 5)  # the robot never stopped publishing
+
+
+def test_after_a_router_restart_every_service_reconnects_and_the_stream_resumes_within_2_s(supervised) -> None:  # type: ignore[no-untyped-def]
+    sup, states, _ = supervised
+    before = sup.pids()
+    os.kill(before["router"], signal.SIGKILL)
+    _wait(lambda: sup.pids()["router"] not in (None, before["router"]), 10)
+    n = len(states)
+    resumed_after = _wait(lambda: len(states) > n + 10, 10)
+    assert resumed_after < 2.0 + 0.5, resumed_after  # + the new router's own start-up
+    after = sup.pids()
+    assert after["robot-driver"] == before["robot-driver"] and after["monitor"] == before["monitor"]
+    assert sup.restarts() == {"router": 1, "robot-driver": 0, "monitor": 0}
+
+
+def test_bunny_up_stops_every_process_on_sigterm() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "bunny_services.cli", "up", "--endpoint", endpoint,
+                             "--only", "router,monitor"], stderr=subprocess.PIPE, text=True)
+    try:
+        with Bus.open(BusConfig(connect=[endpoint], open_timeout_s=20), "t") as bus:
+            alive: set[str] = set()
+            bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
+            _wait(lambda: {"router", "monitor"} <= alive, 30)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+        assert "stopped" in proc.stderr.read()  # type: ignore[union-attr]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_a_process_spec_can_supervise_any_program() -> None:
+    spec = ProcessSpec("sleeper", (sys.executable, "-c", "import time; time.sleep(30)"))
+    sup = Supervisor([spec], stop_grace_s=5)
+    sup.start()
+    assert sup.pids()["sleeper"] is not None
+    assert sup.stop() == {"sleeper": -signal.SIGTERM}
