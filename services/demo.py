@@ -1,97 +1,292 @@
-"""``bunny demo``: the whole system as it exists today, started, exercised, summarised, stopped.
+"""``bunny demo``: the whole system in simulation, as separate processes, recorded and summarised.
 
-Today that is the bus itself: a router service and the monitor as separate processes, a
-two-hand tracking frame round-tripping between two more processes through that router, the
-codec's speed, and a clean SIGTERM shutdown of every process. Each service that lands joins
-this command (the deployment issue turns it into the full simulated pipeline).
+Simulated Vision Pro (a scripted bimanual operator) -> pose-bridge -> hand-retarget and
+arm-control -> robot-driver (MuJoCo) -> haptics-driver (into the glove firmware running in
+simavr when it is built here) and the recorder, all through a Zenoh router, supervised as by
+``bunny up``. It records one MCAP episode and ends with a summary: the rate of every stream,
+end-to-end latency (Vision Pro frame received -> robot-driver applying the command computed
+from it, traced by sequence numbers), solver times, tracking errors, haptic frames, where the
+recording is, and whether the pipeline did its job.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
+import subprocess
 import sys
+import tempfile
+import threading
 import time
+from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from bunny import keys
-from bunny.bench import run_bus, run_codec
-from bunny.bus import Bus, BusConfig
-from bunny.testing import ServiceProcess, free_tcp_port
+from bunny.bus import Bus, BusConfig, Received
+from bunny.messages import (
+    SIDES,
+    ArmJointCommand,
+    EpisodeRequest,
+    EpisodeStatus,
+    HandJointCommand,
+    HandTrackingFrame,
+    Message,
+    ServiceStats,
+)
+from bunny.testing import free_tcp_port
+from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor
 
-SERVICES = ("router", "monitor")
-
-
-def _wait_alive(bus: Bus, services: tuple[str, ...], timeout_s: float) -> set[str]:
-    alive: set[str] = set()
-    bus.watch_alive(keys.ALL_ALIVE, lambda key, up: alive.add(key.split("/")[2]) if up else None)
-    deadline = time.monotonic() + timeout_s
-    while not set(services) <= alive and time.monotonic() < deadline:
-        time.sleep(0.05)
-    return alive
-
-
-def _all_running(jsonl: str, services: tuple[str, ...]) -> bool:
-    states = {r["service"]: r["state"] for r in json.loads(jsonl)["services"]}
-    return all(states.get(name) == "running" for name in services)
+SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
+            "recorder", "visionpro-sim")
+_REPO = Path(__file__).resolve().parent.parent
 
 
-def run(count: int, rate_hz: float) -> dict[str, Any]:
+class Trace:
+    """Everything the demo observes on the bus (Zenoh threads write, the main thread reads)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.counts: dict[str, int] = defaultdict(int)
+        self.first_s: dict[str, float] = {}
+        self.last_s: dict[str, float] = {}
+        self.frame_rx_ns: dict[int, int] = {}
+        self.applied_ns: dict[str, dict[int, int]] = {f"{k}/{s}": {} for k in ("arm", "hand") for s in SIDES}
+        self.stats: dict[str, ServiceStats] = {}
+
+    def on_data(self, r: Received[Message]) -> None:
+        now = time.monotonic()
+        with self.lock:
+            self.counts[r.key] += 1
+            self.first_s.setdefault(r.key, now)
+            self.last_s[r.key] = now
+            msg = r.msg
+            if isinstance(msg, HandTrackingFrame):
+                self.frame_rx_ns[msg.seq] = msg.receive_stamp_ns
+            elif isinstance(msg, ArmJointCommand | HandJointCommand) and "/applied/" in r.key and msg.source_seq >= 0:
+                kind = "arm" if isinstance(msg, ArmJointCommand) else "hand"
+                self.applied_ns[f"{kind}/{msg.side}"].setdefault(msg.source_seq, msg.stamp_ns)
+
+    def on_stats(self, r: Received[ServiceStats]) -> None:
+        with self.lock:
+            self.stats[r.msg.service] = r.msg
+
+    def rates(self) -> dict[str, float]:
+        with self.lock:
+            return {k: (n - 1) / (self.last_s[k] - self.first_s[k])
+                    for k, n in sorted(self.counts.items()) if n > 1 and self.last_s[k] > self.first_s[k]}
+
+    def latencies_ms(self, path: str) -> list[float]:
+        """Per new pose that reached the robot: frame received -> first application, ms."""
+        with self.lock:
+            applied = [self.applied_ns[f"{path}/{s}"] for s in SIDES]
+            return [(t - self.frame_rx_ns[seq]) * 1e-6 for a in applied for seq, t in a.items()
+                    if seq in self.frame_rx_ns]
+
+
+def _glove_boards(tmp: Path) -> tuple[list[ProcessSpec], list[str]]:
+    """The glove firmware in simavr, one board per hand, when the firmware can be built here."""
+    build = _REPO / "firmware" / "build.sh"
+    if not build.exists() or shutil.which("avr-gcc") is None:
+        return [], []
+    try:
+        out = subprocess.run(["bash", str(build)], capture_output=True, text=True, timeout=300, check=True)
+    except (subprocess.SubprocessError, OSError):
+        return [], []
+    build_dir = Path(out.stdout.strip().splitlines()[-1])
+    specs, sets = [], []
+    for side in SIDES:
+        link = tmp / f"glove-{side}"
+        specs.append(ProcessSpec(f"glove-{side}", (str(build_dir / "glove_sim"), str(build_dir / "haptic_glove.elf"),
+                                                   "--link", str(link)), helper=True))
+        sets.append(f"boards.{side}.port={link}")
+    return specs, sets
+
+
+def _cpu_s(pid: int | None) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    return float(np.percentile(xs, q)) if xs else None
+
+
+def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False) -> dict[str, Any]:
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    summary: dict[str, Any] = {"router": endpoint}
-    print(f"starting router on {endpoint} and the monitor, as separate processes ...", flush=True)
-    with ServiceProcess(["router", "--listen", endpoint, "--set", "stats_period_s=0.5"]) as router, \
-            ServiceProcess(["monitor", "--connect", endpoint, "--set", "output=jsonl",
-                            "--set", "print_period_s=0.5", "--set", "stats_period_s=0.5"]) as monitor:
-        with Bus.open(BusConfig(connect=[endpoint]), "demo") as bus:
-            alive = _wait_alive(bus, SERVICES, timeout_s=20)
+    avp_port = free_tcp_port()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bunny-demo-"))
+    boards, board_sets = _glove_boards(tmp)
+
+    def svc(name: str, *extra: str) -> ProcessSpec:
+        join = ("--listen", endpoint) if name == "router" else ("--connect", endpoint)
+        return ProcessSpec.bunny(name, *join, *[a for kv in extra for a in ("--set", kv)])
+
+    specs = [
+        svc("router"),
+        svc("robot-driver"),
+        svc("arm-control", "solver.codegen=false"),  # no 50 s C build on a fresh install
+        svc("hand-retarget"),
+        *boards,
+        svc("haptics-driver", *board_sets, f"calibration.directory={tmp / 'calibration'}",
+            "calibration.duration_s=2.0"),
+        svc("recorder", f"output_dir={out_dir}"),
+        svc("pose-bridge", f"port={avp_port}"),
+        ProcessSpec("visionpro-sim", (sys.executable, "-m", "bunny_services.cli", "visionpro-sim",
+                                      "--port", str(avp_port), "--script", script, "--loop")),
+    ]
+    say(f"starting {len(specs)} processes through router {endpoint}"
+        + ("" if boards else " (no AVR toolchain: haptics without the emulated glove)"))
+    sup = Supervisor(specs, RestartPolicy(initial_s=0.5, max_s=2.0))
+    trace = Trace()
+    summary: dict[str, Any] = {"router": endpoint, "script": script, "emulated_glove": bool(boards)}
+    t_start = time.monotonic()
+    sup.start()
+    try:
+        with Bus.open(BusConfig(connect=[endpoint], open_timeout_s=30), "demo") as bus:
+            alive: set[str] = set()
+            bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
+            bus.subscribe(keys.DATA, None, trace.on_data)
+            bus.subscribe(keys.ALL_STATS, ServiceStats, trace.on_stats)
+            wanted = {n for n in SERVICES if n != "visionpro-sim"}
+            deadline = time.monotonic() + 90
+            while not wanted <= alive and time.monotonic() < deadline:
+                sup.poll()
+                time.sleep(0.1)
+            summary["startup_s"] = round(time.monotonic() - t_start, 2)
             summary["alive"] = sorted(alive)
-            print(f"alive on the bus: {', '.join(sorted(alive)) or 'nothing'}", flush=True)
-            print("codec: timing encode + decode of a two-hand tracking frame ...", flush=True)
-            summary["codec"] = run_codec(iterations=5000, block=100)
-            print(f"bus: {count} two-hand frames at {rate_hz:g} Hz, round trip through the router ...", flush=True)
-            summary["bus"] = run_bus(count, rate_hz, startup_timeout_s=30, endpoint=endpoint)
-        line = monitor.read_stdout_until(lambda ln: _all_running(ln, SERVICES), timeout_s=10)
-        summary["health"] = {r["service"]: {"state": r["state"], "gauges": r["gauges"]}
-                             for r in json.loads(line)["services"]}
-        summary["shutdown"] = {}
-        for name, proc in (("monitor", monitor), ("router", router)):
-            code, seconds = proc.terminate()
-            summary["shutdown"][name] = {"exit_code": code, "seconds": round(seconds, 3)}
+            say(f"alive after {summary['startup_s']} s: {', '.join(sorted(alive))}")
+            status = bus.request(keys.rpc("recorder", "episode"),
+                                 EpisodeRequest(action="start", task=f"demo-{script}", operator="visionpro-sim"),
+                                 EpisodeStatus, timeout_s=5)
+            say(f"recording {status.path}; operator script '{script}' for {duration_s:g} s ...")
+            cpu0 = {name: _cpu_s(pid) for name, pid in sup.pids().items()}
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < duration_s:
+                sup.poll()
+                time.sleep(0.2)
+                if not quiet and int(time.monotonic() - t0) % 5 == 0:
+                    n = sum(trace.counts.values())
+                    print(f"\r  {time.monotonic() - t0:5.1f} s  {n} messages", end="", flush=True)
+            elapsed = time.monotonic() - t0
+            say("")
+            cpu = {name: round(100 * (_cpu_s(pid) - cpu0.get(name, 0.0)) / elapsed, 1)
+                   for name, pid in sup.pids().items()}
+            final = bus.request(keys.rpc("recorder", "episode"), EpisodeRequest(action="stop", success=None),
+                                EpisodeStatus, timeout_s=10)
+            summary.update(_summarise(trace, cpu, final, sup.restarts()))
+    finally:
+        summary["exit_codes"] = sup.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+    summary["ok"] = _ok(summary)
     return summary
 
 
-def _print(summary: dict[str, Any]) -> None:
-    codec, bus = summary["codec"]["frame"], summary["bus"]
+def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus, restarts: dict[str, int]) -> dict[str, Any]:
+    arm, hand = trace.latencies_ms("arm"), trace.latencies_ms("hand")
+    stats = trace.stats
+    g = {name: s.gauges for name, s in stats.items()}
+    c = {name: s.counters for name, s in stats.items()}
+    frames = len(trace.frame_rx_ns)
+    reached = {path: len({seq for s in SIDES for seq in trace.applied_ns[f"{path}/{s}"]}) for path in ("arm", "hand")}
+    return {
+        "rates_hz": {k: round(v, 1) for k, v in trace.rates().items()},
+        "latency_ms": {path: {"p50": _pct(x, 50), "p99": _pct(x, 99), "n": len(x)} for path, x in
+                       (("hand", hand), ("arm", arm))},
+        "frames": frames,
+        "frames_reaching_robot": reached,
+        "solver_ms": {
+            "arm-control": {s: (g.get("arm-control", {}).get(f"{s}/solve_ms_p50"),
+                                g.get("arm-control", {}).get(f"{s}/solve_ms_p99")) for s in SIDES},
+            "hand-retarget": {s: (g.get("hand-retarget", {}).get(f"{s}/solve_ms_p50"),
+                                  g.get("hand-retarget", {}).get(f"{s}/solve_ms_p99")) for s in SIDES},
+        },
+        "tracking": {s: {"pos_err_mm": 1000 * g.get("arm-control", {}).get(f"{s}/pos_err_m", float("nan")),
+                         "rot_err_deg": float(np.degrees(g.get("arm-control", {}).get(f"{s}/rot_err_rad", float("nan")))),
+                         "min_sphere_dist_mm": 1000 * g.get("arm-control", {}).get(f"{s}/min_sphere_dist_m", float("nan")),
+                         "sigma_min": g.get("arm-control", {}).get(f"{s}/sigma_min")} for s in SIDES},
+        "arm_engaged": bool(g.get("arm-control", {}).get("engaged", 0.0)),
+        "haptic_frames": {s: trace.counts.get(keys.haptic_command(s), 0) for s in SIDES},
+        "glove_boards": {s: {"connected": g.get("haptics-driver", {}).get(f"board_connected/{s}"),
+                             "frames_bad": g.get("haptics-driver", {}).get(f"board_frames_bad/{s}")} for s in SIDES},
+        "rejections": {name: {k: v for k, v in cs.items() if k.startswith(("rejected", "callback_error"))}
+                       for name, cs in c.items()},
+        "cpu_percent": cpu,
+        "restarts": restarts,
+        "recording": {"path": final.path, "messages": final.messages, "dropped": final.dropped,
+                      "bytes": final.bytes_written},
+    }
+
+
+def _ok(s: dict[str, Any]) -> bool:
+    """The pipeline did its job: every service up, most new poses reached the hands and arm
+    commands reached the arms (they engage only after the operator's hands held still), nothing
+    lost by the recorder, every process stopped cleanly."""
+    if "latency_ms" not in s:
+        return False
+    frames = max(1, s["frames"])
+    return (set(SERVICES) - {"visionpro-sim"} <= set(s["alive"])
+            and s["frames_reaching_robot"]["hand"] >= 0.5 * frames
+            and s["frames_reaching_robot"]["arm"] >= 0.1 * frames
+            and s["recording"]["dropped"] == 0 and s["recording"]["messages"] > 0
+            and all(code in (0, -15) for code in s["exit_codes"].values()))
+
+
+def _fmt(x: float | None, unit: str = "") -> str:
+    return "-" if x is None or x != x else f"{x:.2f}{unit}"
+
+
+def _print(s: dict[str, Any]) -> None:
     print("\n=== bunny demo summary ===")
-    print(f"router            {summary['router']}")
-    for name, h in sorted(summary["health"].items()):
-        gauges = ", ".join(f"{k}={v:g}" for k, v in sorted(h["gauges"].items()))
-        print(f"service           {name:<10} {h['state']:<8} {gauges}")
-    print(f"codec (two hands) encode {codec['encode']['median_us']:.1f} µs, decode "
-          f"{codec['decode']['median_us']:.1f} µs, both {codec['encode_decode']['median_us']:.1f} µs (median)")
-    print(f"bus round trip    median {bus['median_ms']:.3f} ms, p99 {bus['p99_ms']:.3f} ms, "
-          f"{bus['received']}/{bus['count']} frames back, {bus['lost']} lost")
-    for name, s in summary["shutdown"].items():
-        print(f"shutdown          {name:<10} exit {s['exit_code']} in {s['seconds']:.2f} s (SIGTERM)")
-
-
-def ok(summary: dict[str, Any]) -> bool:
-    return (set(SERVICES) <= set(summary["alive"]) and summary["bus"]["lost"] == 0
-            and all(s["exit_code"] == 0 for s in summary["shutdown"].values()))
+    print(f"operator script   {s['script']} (simulated Vision Pro), router {s['router']}, "
+          f"start-up {s.get('startup_s', '-')} s")
+    print("streams (Hz)      " + "\n                  ".join(f"{k:<36} {v:7.1f}" for k, v in s["rates_hz"].items()))
+    for path in ("hand", "arm"):
+        lat = s["latency_ms"][path]
+        print(f"latency {path:<5}     Vision Pro frame received -> applied by robot-driver: p50 {_fmt(lat['p50'], ' ms')}, "
+              f"p99 {_fmt(lat['p99'], ' ms')} ({lat['n']} poses; {s['frames_reaching_robot'][path]}/{s['frames']} frames)")
+    for svc, sides in s["solver_ms"].items():
+        print(f"solver {svc:<14} " + ", ".join(f"{side} p50 {_fmt(v[0], ' ms')} p99 {_fmt(v[1], ' ms')}"
+                                              for side, v in sides.items()))
+    for side, t in s["tracking"].items():
+        print(f"arm {side:<5} tracking  position error {_fmt(t['pos_err_mm'], ' mm')}, rotation {_fmt(t['rot_err_deg'], '°')}, "
+              f"closest spheres {_fmt(t['min_sphere_dist_mm'], ' mm')}, σmin {_fmt(t['sigma_min'])}")
+    print(f"haptics           frames {s['haptic_frames']}, emulated glove boards: "
+          + ("; ".join(f"{k}: connected={v['connected']}" for k, v in s["glove_boards"].items())
+             if s["emulated_glove"] else "none (no AVR toolchain)"))
+    print(f"cpu (% of a core) {s['cpu_percent']}")
+    if any(s["rejections"].values()):
+        print(f"rejections        {s['rejections']}")
+    rec = s["recording"]
+    print(f"recording         {rec['path']} ({rec['messages']} messages, {rec['dropped']} dropped, "
+          f"{rec['bytes'] / 2**20:.1f} MiB)")
+    print("                  open it in Foxglove (File > Open local file) with the layout deploy/foxglove/layout.json")
+    print(f"processes         exit codes {s['exit_codes']}, restarts {s['restarts']}")
+    print(f"pipeline          {'OK' if s['ok'] else 'FAILED'}")
 
 
 def cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bunny demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--count", type=int, default=1000, help="frames to round-trip (default 1000)")
-    parser.add_argument("--rate", type=float, default=200.0, help="frames per second (default 200)")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--script", default="handover", help="operator script of the simulated Vision Pro")
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds of teleoperation (default 20)")
+    parser.add_argument("--out", type=Path, default=Path("recordings"), help="where the episode is written")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = parser.parse_args(argv)
-    summary = run(args.count, args.rate)
+    summary = run(args.script, args.duration, args.out, quiet=args.json)
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary, default=str))
     else:
         _print(summary)
-    good = ok(summary)
-    print("demo OK" if good else "demo FAILED", file=sys.stderr if not good else sys.stdout)
-    return 0 if good else 1
+    return 0 if summary["ok"] else 1

@@ -33,6 +33,9 @@ class ProcessSpec:
 
     name: str
     command: tuple[str, ...]
+    #: A helper that reads commands on stdin (it gets a pipe that stays open) and whose stdout is
+    #: not for the operator (discarded), such as the emulated glove board.
+    helper: bool = False
 
     @classmethod
     def bunny(cls, name: str, *args: str) -> ProcessSpec:
@@ -122,13 +125,18 @@ class Supervisor:
                     log.error("%s ignored SIGTERM for %.0f s: killing it", child.spec.name, self.stop_grace_s)
                     child.proc.kill()
                     codes[child.spec.name] = child.proc.wait()
+                if child.proc.stdin is not None:
+                    child.proc.stdin.close()
                 child.proc = None
             for child in self._children:
                 child.restart_at = None
         return codes
 
     def _spawn(self, child: _Child) -> None:
-        child.proc = subprocess.Popen(child.spec.command, env=self._env)
+        helper = child.spec.helper
+        child.proc = subprocess.Popen(child.spec.command, env=self._env,
+                                      stdin=subprocess.PIPE if helper else None,
+                                      stdout=subprocess.DEVNULL if helper else None)
         child.started_at, child.restart_at = time.monotonic(), None
         log.info("started %s (pid %d)", child.spec.name, child.proc.pid,
                  extra=fields(service=child.spec.name, pid=child.proc.pid))

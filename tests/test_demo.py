@@ -1,18 +1,30 @@
-"""The README's first command runs what exists and ends in a truthful summary."""
+"""The README's first command: the whole pipeline in simulation, recorded, with a truthful summary."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+from pathlib import Path
+
+from mcap.reader import make_reader
 
 
-def test_bunny_demo_starts_every_service_round_trips_frames_and_stops_cleanly() -> None:
-    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--count", "50", "--json"],
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr[-2000:]
-    summary = json.loads(out.stdout.strip().splitlines()[-2])  # last line is "demo OK"
-    assert {"router", "monitor"} <= set(summary["alive"])
-    assert summary["bus"]["received"] == 50 and summary["bus"]["lost"] == 0
-    assert all(s["exit_code"] == 0 and s["seconds"] < 2 for s in summary["shutdown"].values())
-    assert summary["health"]["router"]["state"] == "running"
+def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "5",
+                          "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    s = json.loads(out.stdout.strip().splitlines()[-1])
+    assert s["ok"]
+    assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
+            "recorder"} <= set(s["alive"])
+    assert s["rates_hz"]["bunny/vision/hands"] > 60  # ~90 new poses a second from the simulated headset
+    for path in ("hand", "arm"):
+        assert s["latency_ms"][path]["n"] > 0 and s["latency_ms"][path]["p50"] > 0
+    assert min(s["haptic_frames"].values()) > 0
+    assert all(code in (0, -15) for code in s["exit_codes"].values())
+    with open(s["recording"]["path"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    topics = {c.topic for c in summary.channels.values()}
+    assert {"/bunny/vision/hands", "/bunny/robot/left/applied/arm", "/bunny/hand/right/command"} <= topics
