@@ -35,6 +35,7 @@ SOLVERS = {
     "gauss_newton_c": {"kind": "gauss_newton", "codegen": True},
     "gauss_newton": {"kind": "gauss_newton", "codegen": False},
     "ipopt": {"kind": "ipopt", "codegen": False},
+    "ipopt_c": {"kind": "ipopt", "codegen": True},  # compiled callbacks, IPOPT from the wheel
 }
 
 
@@ -61,12 +62,12 @@ def trajectory(ctl: dict[str, ArmController], ticks: int) -> dict[str, list[np.n
     return out
 
 
-def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, list]]:
+def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, list]]:
     cfg = ArmControlConfig.model_validate({"terms": row, "solver": solver})
     ctl = {s: ArmController(s, cfg) for s in ("left", "right")}
     targets = trajectory(ctl, ticks)
     q = {s: Q_HOME.copy() for s in ctl}
-    solve_ms, step_ms, err = [], [], []
+    solve_ms, step_ms, err, iters = [], [], [], []
     for k in range(ticks):
         for s, o in (("left", "right"), ("right", "left")):
             t0 = time.perf_counter()
@@ -75,8 +76,9 @@ def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np
                 step_ms.append((time.perf_counter() - t0) * 1e3)
                 solve_ms.append(st.solve.solve_s * 1e3 if st.solve else np.nan)
                 err.append(st.pos_err_m)
+                iters.append(st.solve.iterations if st.solve else np.nan)
             q[s] = st.q_rad
-    return np.array(solve_ms), np.array(step_ms), np.array(err), targets
+    return np.array(solve_ms), np.array(step_ms), np.array(err), np.array(iters, float), targets
 
 
 def dls_ik(kin, targets: list[np.ndarray]) -> np.ndarray:  # type: ignore[no-untyped-def]
@@ -140,18 +142,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=600)
     ap.add_argument("--solvers", default=",".join(SOLVERS))
+    ap.add_argument("--rows", default=",".join(ROWS), help="comma-separated row names")
+    ap.add_argument("--ipopt-opt", action="append", default=[], metavar="NAME=VALUE",
+                    help="extra IPOPT option to compare settings, e.g. hessian_approximation=limited-memory")
     args = ap.parse_args()
+    from bunny_services.arm_control import solver as solver_mod
+
+    for kv in args.ipopt_opt:
+        name, value = kv.split("=", 1)
+        try:
+            solver_mod.IPOPT_EXTRA["ipopt." + name] = float(value) if "." in value or "e" in value else int(value)
+        except ValueError:
+            solver_mod.IPOPT_EXTRA["ipopt." + name] = value
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core, like the paper
     print(f"arm-control, left arm, {args.ticks} ticks of a bimanual trajectory, one core")
-    print(f"{'row':28s} {'solver':16s} {'solve p50':>10s} {'p99':>8s} {'step p50':>9s} {'p99':>8s} {'err p50 mm':>10s}")
+    print(f"{'row':28s} {'solver':16s} {'solve p50':>10s} {'p99':>8s} {'step p50':>9s} {'p99':>8s} {'err p50 mm':>10s} {'err p99 mm':>10s} {'iters p50':>9s}")
     targets = None
     for name in args.solvers.split(","):
-        for row, terms in ROWS.items():
-            solve, step, err, targets = run(terms, SOLVERS[name], args.ticks)
+        for row in args.rows.split(","):
+            solve, step, err, iters, targets = run(ROWS[row], SOLVERS[name], args.ticks)
             w = slice(30, None)  # after the warm-up
             print(f"{row:28s} {name:16s} {np.nanpercentile(solve[w], 50):10.3f} {np.nanpercentile(solve[w], 99):8.3f} "
-                  f"{np.percentile(step[w], 50):9.3f} {np.percentile(step[w], 99):8.3f} {np.median(err[w]) * 1e3:10.2f}",
+                  f"{np.percentile(step[w], 50):9.3f} {np.percentile(step[w], 99):8.3f} {np.median(err[w]) * 1e3:10.2f} "
+                  f"{np.percentile(err[w], 99) * 1e3:10.2f} {np.nanmedian(iters[w]):9.0f}",
                   flush=True)
     assert targets is not None
     from bunny_services.arm_control.controller import arm_models

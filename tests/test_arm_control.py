@@ -307,6 +307,55 @@ def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, mo
     assert np.abs(a - b).max() < 1e-6
 
 
+def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_ipopt(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import bunny_services.arm_control.solver as solver_mod
+    from bunny_services.arm_control import controller as ctl_mod
+
+    monkeypatch.setattr(ctl_mod, "_SOLVERS", {})  # fresh solvers: no warm-start state from other tests
+    builds = []
+    real_build = solver_mod._build
+    monkeypatch.setattr(solver_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
+    over = {"terms": {"collision": False, "environment": False, "singularity": True}}  # small: ~1 s of gcc
+    plain = ArmController("left", ArmControlConfig.model_validate({**over, "solver": {"kind": "ipopt", "codegen": False}}))
+    cfg = ArmControlConfig.model_validate({**over, "solver": {"kind": "ipopt", "codegen": True, "cache_dir": str(tmp_path)}})
+    compiled = ArmController("left", cfg)
+    assert compiled.solver.compiled and not plain.solver.compiled
+    ctl_mod._SOLVERS.clear()  # a new process looks the library up on disk: no rebuild
+    again = ArmController("left", cfg)
+    assert again.solver.compiled and again.solver is not compiled.solver
+    assert len(builds) == 1 and len(list(tmp_path.glob("*/solver.so"))) == 1
+    T0 = plain.models.fine.T_world_ee(Q_HOME)
+    q_a, q_b = Q_HOME.copy(), Q_HOME.copy()
+    for dp in ([0.05, -0.03, 0.02], [0.0, 0.04, -0.03], [-0.04, 0.0, 0.05], [0.02, 0.02, 0.02]):
+        T = T0.copy()
+        T[:3, 3] += dp
+        for _ in range(5):  # the same sequence for both: the same warm starts
+            a, b = plain.step(q_a, T, dt_s=DT), compiled.step(q_b, T, dt_s=DT)
+            assert a.solve is not None and b.solve is not None
+            assert b.solve.iterations == a.solve.iterations > 0
+            assert np.abs(a.q_rad - b.q_rad).max() < 1e-8
+            q_a, q_b = a.q_rad, b.q_rad
+    for _ in range(30):  # v_max·dt limits a tick's step: a few more ticks to reach the last target
+        q_b = compiled.step(q_b, T, dt_s=DT).q_rad
+    assert np.linalg.norm(plain.models.fine.T_world_ee(q_b)[:3, 3] - T[:3, 3]) < 1e-3  # it tracks
+
+
+def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import bunny_services.arm_control.solver as solver_mod
+    from bunny_services.arm_control import controller as ctl_mod
+
+    monkeypatch.setattr(ctl_mod, "_SOLVERS", {})
+    monkeypatch.setattr(solver_mod, "_compiler", lambda: None)
+    over = {"terms": {"collision": False, "environment": False, "singularity": False}}
+    ctl = ArmController("left", ArmControlConfig.model_validate(
+        {**over, "solver": {"kind": "ipopt", "codegen": True, "cache_dir": str(tmp_path)}}))
+    assert not ctl.solver.compiled and not list(tmp_path.iterdir())
+    T = ctl.models.fine.T_world_ee(Q_HOME)
+    T[:3, 3] += [0.002, 0.0, 0.0]  # within one tick's v_max·dt
+    st = ctl.step(Q_HOME, T, dt_s=DT)
+    assert st.solve is not None and st.solve.success and st.pos_err_m < 1e-4
+
+
 # ----------------------------------------------------------------------------- teleop
 def wrist(p: tuple[float, float, float], yaw: float = 0.0) -> np.ndarray:
     """An operator wrist, hand flat (palm down: x = -z world), fingers pointing along ``yaw``."""

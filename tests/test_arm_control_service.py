@@ -20,6 +20,7 @@ from bunny.messages import (
     ServiceStats,
 )
 from bunny.service import ServiceThread
+from bunny.testing import ServiceProcess
 from bunny_services.arm_control.config import ArmControlConfig
 from bunny_services.arm_control.controller import arm_models
 from bunny_services.arm_control.service import ArmControl
@@ -150,3 +151,52 @@ def test_cli_prints_its_config() -> None:
     from bunny_services.arm_control.service import cli
 
     assert cli(["--print-config", "--set", "solver.kind=ipopt"]) == 0
+
+
+def test_the_program_follows_frames_and_exits_cleanly_on_sigterm(router) -> None:  # type: ignore[no-untyped-def]
+    """``bunny arm-control`` as its own process: frames + joint states in, solved commands out."""
+    bus = router.client("operator")
+    cmds: dict[str, list[ArmJointCommand]] = {"left": [], "right": []}
+    lock = threading.Lock()
+
+    def on_cmd(r) -> None:  # type: ignore[no-untyped-def]
+        with lock:
+            cmds[r.msg.side].append(r.msg)
+
+    for s in cmds:
+        bus.subscribe(keys.arm_command(s), ArmJointCommand, on_cmd)
+    pubs = {s: bus.publisher(keys.joint_state(s), JointState, qos=CONTROL) for s in cmds}
+    frames = bus.publisher(keys.HAND_FRAMES, HandTrackingFrame, qos=CONTROL)
+    args = ["arm-control", "--connect", router.endpoint, "--set", "solver.codegen=false",
+            "--set", "teleop.stable_hold_s=0.2", "--set", "teleop.filter_pos_alpha=1.0"]
+    pl, pr = np.array([0.3, 0.3, 1.1]), np.array([0.3, -0.2, 1.1])
+    with ServiceProcess(args) as proc:
+        seq, q = 0, {s: Q_HOME.copy() for s in cmds}
+        deadline = time.monotonic() + 60.0  # start-up builds the models and solvers (a few s)
+        moved = False
+        while not moved and time.monotonic() < deadline and proc.proc.poll() is None:
+            with lock:  # a perfect robot: the measured state is the last command
+                for s in cmds:
+                    if cmds[s] and cmds[s][-1].source_seq >= 0:
+                        q[s] = cmds[s][-1].q_rad
+            for s in cmds:
+                pubs[s].put(state(s, q[s], seq))
+            seq += 1
+            # held still (engages after 0.2 s), then the left wrist goes 5 cm forward
+            with lock:
+                n_solved = len([c for c in cmds["left"] if c.source_seq >= 0])
+            dl = np.array([0.05, 0.0, 0.0]) if n_solved > 40 else np.zeros(3)
+            frames.put(frame(seq, pl + dl, pr))
+            time.sleep(1 / 90)
+            moved = bool(np.abs(q["left"] - Q_HOME).max() > 0.01)
+        assert moved, proc.stderr_tail()
+        code, took_s = proc.terminate()
+    assert code == 0 and took_s < 2.0
+    with lock:
+        for s in cmds:
+            per_frame = [c for c in cmds[s] if c.source_seq >= 0]
+            assert per_frame and all(0 < c.source_seq <= seq for c in per_frame)
+            assert all(np.all(np.isfinite(c.q_rad)) for c in cmds[s])
+        T0 = arm_models("left").fine.T_world_ee(Q_HOME)
+        T = arm_models("left").fine.T_world_ee(cmds["left"][-1].q_rad)
+    assert T[0, 3] - T0[0, 3] > 0.005  # the left ee went forward, as the wrist did

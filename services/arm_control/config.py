@@ -73,7 +73,7 @@ class Safety(_Strict):
 
 class SolverConfig(_Strict):
     kind: Literal["gauss_newton", "ipopt"] = Field(default="gauss_newton", description="gauss_newton: sqpmethod + qrqp with a Gauss-Newton Hessian")
-    codegen: bool = Field(default=True, description="gauss_newton only: generate C and compile it (cached)")
+    codegen: bool = Field(default=True, description="generate C and compile it once (cached): gauss_newton the whole solver, ipopt its callbacks; no compiler: uncompiled")
     max_iter: int = Field(default=10, ge=1, le=200)
     tol: float = Field(default=1e-6, gt=0)
     cache_dir: str | None = Field(default=None, description="compiled solvers (default $BUNNY_CACHE_DIR/arm-control or ~/.cache/bunny/arm-control)")

@@ -31,7 +31,7 @@ from .kinematics import (
     sigma_min,
 )
 from .objective import FLOOR_Z, OBSTACLE_BOXES, ProblemSpec, build_problem, pack_params
-from .solver import NlpSolver, SolveOutput
+from .solver import CODEGEN_VERSION, NlpSolver, SolveOutput
 
 #: A self pair that never separates further than this over the joint range is structure, not a
 #: collision: skipped (the paper's same-link/parent-child rule, extended by measurement).
@@ -88,15 +88,17 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolve
     spec = ProblemSpec(side, terms.collision, terms.environment, terms.singularity, terms.ik_form,
                        terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0)
     opts = {"kind": solver.kind, "max_iter": solver.max_iter, "tol": solver.tol}
-    key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen and solver.kind == "gauss_newton",
-           solver.cache_dir)
+    key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen, solver.cache_dir)
+    # what the compiled library depends on (the GN key is unchanged so its existing caches stay valid)
+    # (IPOPT's own options are runtime settings: its compiled callbacks depend on the problem only)
+    extra = opts if solver.kind == "gauss_newton" else {"kind": "ipopt", "callbacks": CODEGEN_VERSION}
     if key not in _SOLVERS:
         from pathlib import Path
 
         prob = build_problem(models.fine, models.coarse, spec)
         _SOLVERS[key] = NlpSolver(prob, **opts, codegen=solver.codegen,
                                   cache_dir=Path(solver.cache_dir) if solver.cache_dir else None,
-                                  key=spec.key(models.coarse.model, opts))
+                                  key=spec.key(models.coarse.model, extra))
     return _SOLVERS[key], spec
 
 

@@ -14,6 +14,7 @@ import os
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,32 +45,64 @@ class SolveOutput:
     cost: float
 
 
+#: IPOPT options for a tiny (7 variables, bounds only), warm-started problem solved at 90 Hz.
+#: ``mu_strategy=adaptive`` converges in fewer iterations than monotone from a warm primal point;
+#: warm-starting the bound multipliers (``warm_start_init_point``) with small pushes keeps IPOPT
+#: from moving x0 = q_prev back into the interior every tick. ``calc_lam_p=False``: the
+#: parameter multipliers are never used and cost a gradient w.r.t. all ~100 parameters per solve.
+IPOPT_OPTIONS: dict = {
+    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+    "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 2,
+    "ipopt.mu_strategy": "adaptive",
+    "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6,
+    "ipopt.linear_solver": "mumps",
+    "calc_lam_p": False, "error_on_fail": False,
+}
+#: Extra options merged last (the benchmark uses it to compare settings).
 IPOPT_EXTRA: dict = {}
+#: The NLP callbacks IPOPT calls, generated to one C library (``nlp`` and ``nlp_grad``: the loader
+#: needs them at init; whether IPOPT evaluates nlp_grad per solve with calc_lam_p=False is not measured).
+IPOPT_CALLBACKS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad")
+#: Bumped when what goes into a compiled library changes (part of the cache key).
+CODEGEN_VERSION = 2
 
 
 class NlpSolver:
-    """``solve(q0, lbx, ubx, p)`` for one :class:`Problem`."""
+    """``solve(q0, lbx, ubx, p)`` for one :class:`Problem`.
+
+    ``codegen``: gauss_newton generates the whole SQP solver to C; ipopt generates the NLP
+    callbacks (cost, gradient, constraint Jacobian, Gauss-Newton or exact Hessian) to C and runs
+    IPOPT itself from the wheel on the compiled library. Without a C compiler both fall back to
+    the SX virtual machine (``self.compiled`` says which one runs).
+    """
 
     def __init__(self, problem: Problem, *, kind: str, max_iter: int, tol: float,
                  codegen: bool, cache_dir: Path | None, key: str) -> None:
         if kind == "gauss_newton" and not problem.least_squares:
             raise ValueError("gauss_newton needs the least-squares forms (ik_form=squared, collision_form=hinge)")
         self.kind = kind
-        self.codegen = codegen and kind == "gauss_newton"
+        self.compiled = False
         nlp = {"x": problem.x, "p": problem.p, "f": problem.f}
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
         gn_hess = ca.Function("nlp_hess_l", [problem.x, problem.p, lam_f, lam_g],
                               [lam_f * problem.H_gn], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        self._compiled: ca.Function | None = None
+        cache = cache_dir or default_cache_dir()
         if kind == "ipopt":
-            opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                    "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
-                    "ipopt.warm_start_init_point": "no", "ipopt.mu_strategy": "adaptive",
-                    "error_on_fail": False, **IPOPT_EXTRA}
+            opts = {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "ipopt.tol": tol, **IPOPT_EXTRA}
+            sx_opts = dict(opts)
             if problem.least_squares:  # Gauss-Newton Hessian: cheaper and better behaved than exact
-                opts["hess_lag"] = ca.Function(
+                sx_opts["hess_lag"] = ca.Function(
                     "nlp_hess_l", [problem.x, problem.p, lam_f, lam_g], [ca.triu(lam_f * problem.H_gn)],
                     ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-            self._solver = ca.nlpsol("arm_ipopt", "ipopt", nlp, opts)
+            self._solver = ca.nlpsol("arm_ipopt", "ipopt", nlp, sx_opts)
+            if codegen:
+                lib = compile_cached(self._solver, key, cache, _ipopt_callbacks_source)
+                if lib is not None:
+                    # nlpsol on a library: IPOPT looks its callbacks up by name (nlp_f, nlp_hess_l, …)
+                    self._solver = ca.nlpsol("arm_ipopt_c", "ipopt", str(lib), opts)
+                    self.compiled = True
         elif kind == "gauss_newton":
             opts = {"hess_lag": gn_hess, "qpsol": "qrqp", "max_iter": max_iter, "tol_pr": tol,
                     "tol_du": tol, "print_header": False, "print_iteration": False,
@@ -77,12 +110,19 @@ class NlpSolver:
                     "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
                                       "error_on_fail": False}}
             self._solver = ca.nlpsol("arm_gn", "sqpmethod", nlp, opts)
+            if codegen:
+                lib = compile_cached(self._solver, key, cache, _solver_source)
+                if lib is not None:
+                    try:
+                        self._compiled = ca.external(self._solver.name(), str(lib))
+                    except RuntimeError as exc:
+                        raise SolverBuildError(f"cannot load {lib}: {exc}") from exc
+                    self.compiled = True
         else:
             raise ValueError(f"unknown solver kind {kind!r} (gauss_newton, ipopt)")
+        self.codegen = self.compiled
         self._f = ca.Function("cost", [problem.x, problem.p], [problem.f])
-        self._compiled: ca.Function | None = None
-        if self.codegen:
-            self._compiled = compile_cached(self._solver, key, cache_dir or default_cache_dir())
+        self._lam_x: np.ndarray | None = None
 
     def solve(self, q0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray) -> SolveOutput:
         t0 = time.perf_counter()
@@ -91,10 +131,16 @@ class NlpSolver:
             solve_s = time.perf_counter() - t0
             q = np.asarray(out["x"]).ravel()
             return SolveOutput(q, -1, bool(np.all(np.isfinite(q))), solve_s, float(out["f"]))
-        out = self._solver(x0=q0, p=p, lbx=lbx, ubx=ubx)
+        args = {"x0": q0, "p": p, "lbx": lbx, "ubx": ubx}
+        if self.kind == "ipopt" and self._lam_x is not None:
+            args["lam_x0"] = self._lam_x
+        out = self._solver(**args)
         solve_s = time.perf_counter() - t0
         stats = self._solver.stats()
         q = np.asarray(out["x"]).ravel()
+        if self.kind == "ipopt":
+            lam = np.asarray(out["lam_x"]).ravel()
+            self._lam_x = lam if np.all(np.isfinite(lam)) else None  # next tick's warm start
         iters = int(stats.get("iter_count", stats.get("iterations", {}).get("iter", [-1])[-1]
                               if isinstance(stats.get("iterations"), dict) else -1))
         return SolveOutput(q, iters, bool(stats.get("success", False)), solve_s, float(out["f"]))
@@ -103,25 +149,45 @@ class NlpSolver:
         return float(self._f(q, p))
 
 
-def compile_cached(solver: ca.Function, key: str, cache_dir: Path) -> ca.Function:
-    """Generate ``solver`` to C, compile it with gcc once per key, load it (a file lock keeps
-    parallel builders from racing)."""
+def _solver_source(solver: ca.Function, c_file: str) -> None:
+    """The whole (sqpmethod) solver as one C file."""
+    solver.generate(c_file, {"with_header": False})
+
+
+def _ipopt_callbacks_source(solver: ca.Function, c_file: str) -> None:
+    """IPOPT's callbacks of an SX ``nlpsol`` as one C file (the solver itself stays in the wheel)."""
+    cg = ca.CodeGenerator(c_file, {"with_header": False})
+    for name in IPOPT_CALLBACKS:
+        cg.add(solver.oracle() if name == "nlp" else solver.get_function(name))
+    cg.generate()
+
+
+def compile_cached(fn: ca.Function, key: str, cache_dir: Path,
+                   source: Callable[[ca.Function, str], None] = _solver_source) -> Path | None:
+    """Generate C for ``fn`` (``source`` writes it), compile it with gcc once per key and return
+    the library; None (logged) when there is no C compiler. A file lock keeps parallel builders
+    (tests, both arms' processes) from racing; the library appears atomically."""
     folder = cache_dir / key
     lib = folder / "solver.so"
     if not lib.exists():
+        if _compiler() is None:
+            log.warning("no C compiler (gcc/cc) on PATH: %s runs uncompiled (slower)", fn.name())
+            return None
         folder.mkdir(parents=True, exist_ok=True)
         with open(folder / ".lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if not lib.exists():
-                _build(solver, folder, lib)
-    try:
-        return ca.external(solver.name(), str(lib))
-    except RuntimeError as exc:
-        raise SolverBuildError(f"cannot load {lib}: {exc}") from exc
+                _build(fn, folder, lib, source)
+    return lib
 
 
-def _build(solver: ca.Function, folder: Path, lib: Path) -> None:
-    cc = shutil.which("gcc") or shutil.which("cc")
+def _compiler() -> str | None:
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def _build(fn: ca.Function, folder: Path, lib: Path,
+           source: Callable[[ca.Function, str], None] = _solver_source) -> None:
+    cc = _compiler()
     if cc is None:
         raise SolverBuildError("no C compiler (gcc/cc) on PATH: set solver.codegen=false")
     t0 = time.monotonic()
@@ -130,7 +196,7 @@ def _build(solver: ca.Function, folder: Path, lib: Path) -> None:
     cwd = os.getcwd()
     try:
         os.chdir(folder)  # casadi writes generated files relative to the working directory
-        solver.generate("solver.c", {"with_header": False})
+        source(fn, "solver.c")
     finally:
         os.chdir(cwd)
     cmd = [cc, "-O2", "-fPIC", "-shared", "-o", str(tmp), str(src), "-lm"]
