@@ -6,19 +6,20 @@
 # Writes into OUT_DIR (created, mode 700):
 #   ca.pem ca.key                 a throw-away certificate authority (10 days)
 #   router.pem router.key         the router: CN=router, SAN localhost, 127.0.0.1, $ROUTER_SANS
-#   <cn>.pem <cn>.key             one client identity per CN (default: every bunny service and
-#                                 "intruder", a valid certificate that no policy names)
-# ROUTER_SANS adds subject alternative names, e.g. ROUTER_SANS="DNS:router,IP:198.18.0.1".
-# FOR TESTS AND LAB TRIALS ONLY: real deployments take keys from their own CA; private keys
-# are never committed (.gitignore has no say here: write them outside the work tree).
+#   <cn>.pem <cn>.key             one client identity per CN (default: every bus service,
+#                                 "operator" for people's tools, and "intruder", a valid
+#                                 certificate that no access-control policy names)
+# ROUTER_SANS adds subject alternative names, e.g. ROUTER_SANS="DNS:router,IP:169.254.77.1".
+# FOR TESTS AND LAB TRIALS ONLY: a real lab signs with its own CA. Private keys are never
+# committed: write them outside the work tree.
 set -euo pipefail
 
 out=${1:?usage: make-test-certs.sh OUT_DIR [CLIENT_CN ...]}
 shift
 clients=("$@")
 if [ ${#clients[@]} -eq 0 ]; then
-  clients=(robot-driver haptics-driver pose-bridge visionpro-sim hand-retarget
-           arm-control recorder monitor intruder)
+  clients=(robot-driver haptics-driver pose-bridge hand-retarget
+           arm-control recorder monitor operator intruder)
 fi
 days=${CERT_DAYS:-10}
 mkdir -p "$out"
