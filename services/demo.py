@@ -122,7 +122,8 @@ def _pct(xs: list[float], q: float) -> float | None:
     return float(np.percentile(xs, q)) if xs else None
 
 
-def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False) -> dict[str, Any]:
+def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
+        robot_sets: tuple[str, ...] = ()) -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
@@ -136,7 +137,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False) -
 
     specs = [
         svc("router"),
-        svc("robot-driver"),
+        svc("robot-driver", *robot_sets),
         svc("arm-control", "solver.codegen=false"),  # no 50 s C build on a fresh install
         svc("hand-retarget"),
         *boards,
@@ -283,8 +284,10 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of teleoperation (default 20)")
     parser.add_argument("--out", type=Path, default=Path("recordings"), help="where the episode is written")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--robot-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a robot-driver setting, e.g. control_hz=500")
     args = parser.parse_args(argv)
-    summary = run(args.script, args.duration, args.out, quiet=args.json)
+    summary = run(args.script, args.duration, args.out, quiet=args.json, robot_sets=tuple(args.robot_set))
     if args.json:
         print(json.dumps(summary, default=str))
     else:

@@ -101,18 +101,24 @@ class RobotDriver(Service[RobotDriverConfig]):
                 dt_s = 1.0 / cfg.control_hz if last_s is None else now_s - last_s
                 last_s = now_s
                 with self._lock:
-                    self._take_commands(now_s)
+                    new_command = self._take_commands(now_s)
                     applied = self.safety.tick(now_s, dt_s)
                     self.driver.apply({s: SideTargets(*applied[s]) for s in self.sides})
                     publish_state, publish_touch = tick % state_every == 0, tick % touch_every == 0
                     states = self.driver.read_state() if (publish_state or publish_touch) else None
+                # A newly applied command goes out on this tick (its stamp is when it reached the
+                # motors); otherwise the applied targets go out with the joint states.
+                if publish_state or new_command:
+                    self._publish_applied(applied, time.time_ns())
                 if states is not None:
-                    self._publish(states, applied, publish_state, publish_touch)
+                    self._publish(states, publish_state, publish_touch)
                 tick += 1
         finally:
             self._emergency_stop("service stopping")
 
-    def _take_commands(self, now_s: float) -> None:
+    def _take_commands(self, now_s: float) -> bool:
+        """Feed new commands to the safety layer; True if any was accepted."""
+        accepted = False
         for side in self.sides:
             for part, latest, guard in (("arm", self._arm_in[side], self.safety.sides[side].arm),
                                         ("hand", self._hand_in[side], self.safety.sides[side].hand)):
@@ -129,6 +135,8 @@ class RobotDriver(Service[RobotDriverConfig]):
                     self._rejected(key, reason)
                 else:
                     self._source_seq[key] = msg.source_seq
+                    accepted = True
+        return accepted
 
     def _rejected(self, key: str, reason: str) -> None:
         name = f"rejected/{key}/{reason}"
@@ -137,7 +145,16 @@ class RobotDriver(Service[RobotDriverConfig]):
         if ok and reason != "estopped":
             self.log.warning("command rejected: %s (%s), %d more suppressed", key, reason, suppressed)
 
-    def _publish(self, states: dict[Side, SideState], applied: Measured, state: bool, touch: bool) -> None:
+    def _publish_applied(self, applied: Measured, stamp_ns: int) -> None:
+        for side in self.sides:
+            arm_q, hand_q = applied[side]
+            self._pub_arm[side].put(ArmJointCommand(side=side, stamp_ns=stamp_ns, q_rad=arm_q,
+                                                    source_seq=self._source_seq.get(f"{side}/arm", -1)))
+            self._pub_hand[side].put(HandJointCommand(side=side, stamp_ns=stamp_ns, q_active_rad=hand_q,
+                                                      q_full_rad=hand_full_from_active(hand_q),
+                                                      source_seq=self._source_seq.get(f"{side}/hand", -1)))
+
+    def _publish(self, states: dict[Side, SideState], state: bool, touch: bool) -> None:
         stamp_ns = time.time_ns()
         for side in self.sides:
             st = states[side]
@@ -146,12 +163,6 @@ class RobotDriver(Service[RobotDriverConfig]):
                     side=side, stamp_ns=stamp_ns, seq=self._seq["state"],
                     arm_q_rad=st.arm_q_rad, arm_dq_rad_s=st.arm_dq_rad_s, arm_effort_nm=st.arm_effort_nm,
                     hand_q_rad=st.hand_q_rad, hand_dq_rad_s=st.hand_dq_rad_s, hand_effort=st.hand_effort))
-                arm_q, hand_q = applied[side]
-                self._pub_arm[side].put(ArmJointCommand(side=side, stamp_ns=stamp_ns, q_rad=arm_q,
-                                                        source_seq=self._source_seq.get(f"{side}/arm", -1)))
-                self._pub_hand[side].put(HandJointCommand(side=side, stamp_ns=stamp_ns, q_active_rad=hand_q,
-                                                          q_full_rad=hand_full_from_active(hand_q),
-                                                          source_seq=self._source_seq.get(f"{side}/hand", -1)))
             if touch and st.fsr_counts is not None:
                 self._pub_touch[side].put(TactileFrame(side=side, stamp_ns=stamp_ns, seq=self._seq["touch"],
                                                        fsr_counts=st.fsr_counts))
