@@ -25,7 +25,7 @@ import numpy as np
 import pinocchio as pin
 
 from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, Side, load_pinocchio, load_spheres
-from bunny.robots.spheres import moving_body_parents
+from bunny.robots.spheres import moving_body_parents, pairs_by_link
 
 #: Hand base frame -> operator-wrist-aligned ee frame (columns: ee axes in hand-base coordinates).
 R_HANDBASE_EE = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -135,14 +135,7 @@ def load_arm_model(side: Side, *, finger_stride: int = 2, finger_inflate_m: floa
         for s in items:
             c = T_j_link[:3, :3] @ np.asarray(s.center_m) + T_j_link[:3, 3]
             spheres.append(ArmSphere(link, joint_of[parent_joint], c, s.radius_m, body))
-    pairs = []
-    for i, si in enumerate(spheres):
-        mi, pi_ = tree[si.body]
-        for j in range(i + 1, len(spheres)):
-            mj, pj = tree[spheres[j].body]
-            if mi == mj or pi_ == mj or pj == mi:  # same moving body or parent-child: skipped
-                continue
-            pairs.append((i, j))
+    pairs = pairs_by_link([s.body for s in spheres], tree)  # same moving body or parent-child: skipped
     return ArmModel(side, tuple(ARM_JOINT_NAMES), q_min, q_max, v_lim, M, T_world_base, T_j7_ee,
                     tuple(spheres), tuple(pairs))
 
@@ -270,14 +263,7 @@ def coarse_model(model: ArmModel, per_body: dict[str, int] | None = None) -> Arm
         k = per_body.get(body, len(items))
         c, r = enclosing_clusters(np.array([s.center_m for s in items]), np.array([s.radius_m for s in items]), k)
         spheres += [ArmSphere(body, items[0].joint, ci, float(ri), body) for ci, ri in zip(c, r, strict=True)]
-    pairs = []
-    for i, si in enumerate(spheres):
-        mi, pi_ = tree[si.body]
-        for j in range(i + 1, len(spheres)):
-            mj, pj = tree[spheres[j].body]
-            if mi == mj or pi_ == mj or pj == mi:
-                continue
-            pairs.append((i, j))
+    pairs = pairs_by_link([s.body for s in spheres], tree)
     return ArmModel(model.side, model.joint_names, model.q_min_rad, model.q_max_rad, model.v_limit_rad_s,
                     model.M_parent_joint, model.T_world_base, model.T_j7_ee, tuple(spheres), tuple(pairs))
 

@@ -109,11 +109,17 @@ def collision_pairs(spheres: list[Sphere], model: str = "arm_hand") -> list[tupl
     missing = {s.link for s in spheres} - tree.keys()
     if missing:
         raise ValueError(f"spheres on links not in model {model!r}: {sorted(missing)}")
+    return pairs_by_link([s.link for s in spheres], tree)
+
+
+def pairs_by_link(links: list[str], tree: dict[str, tuple[str, str | None]]) -> list[tuple[int, int]]:
+    """The pair rule on any sphere list given each sphere's link: ``(i, j)``, ``i < j``, unless
+    both links move together or are joined by one joint (``tree`` from :func:`moving_body_parents`)."""
     pairs = []
-    for i, si in enumerate(spheres):
-        mi, pi = tree[si.link]
-        for j in range(i + 1, len(spheres)):
-            mj, pj = tree[spheres[j].link]
+    for i, link_i in enumerate(links):
+        mi, pi = tree[link_i]
+        for j in range(i + 1, len(links)):
+            mj, pj = tree[links[j]]
             if mi == mj or pi == mj or pj == mi:
                 continue
             pairs.append((i, j))
