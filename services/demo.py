@@ -56,6 +56,7 @@ class Trace:
         self.last_s: dict[str, float] = {}
         self.frame_rx_ns: dict[int, int] = {}
         self.applied_ns: dict[str, dict[int, int]] = {f"{k}/{s}": {} for k in ("arm", "hand") for s in SIDES}
+        self.command_ns: dict[str, dict[int, int]] = {f"{k}/{s}": {} for k in ("arm", "hand") for s in SIDES}
         self.stats: dict[str, ServiceStats] = {}
 
     def on_data(self, r: Received[Message]) -> None:
@@ -67,9 +68,10 @@ class Trace:
             msg = r.msg
             if isinstance(msg, HandTrackingFrame):
                 self.frame_rx_ns[msg.seq] = msg.receive_stamp_ns
-            elif isinstance(msg, ArmJointCommand | HandJointCommand) and "/applied/" in r.key and msg.source_seq >= 0:
+            elif isinstance(msg, ArmJointCommand | HandJointCommand) and msg.source_seq >= 0:
                 kind = "arm" if isinstance(msg, ArmJointCommand) else "hand"
-                self.applied_ns[f"{kind}/{msg.side}"].setdefault(msg.source_seq, msg.stamp_ns)
+                stage = self.applied_ns if "/applied/" in r.key else self.command_ns
+                stage[f"{kind}/{msg.side}"].setdefault(msg.source_seq, msg.stamp_ns)
 
     def on_stats(self, r: Received[ServiceStats]) -> None:
         with self.lock:
@@ -80,12 +82,16 @@ class Trace:
             return {k: (n - 1) / (self.last_s[k] - self.first_s[k])
                     for k, n in sorted(self.counts.items()) if n > 1 and self.last_s[k] > self.first_s[k]}
 
-    def latencies_ms(self, path: str) -> list[float]:
-        """Per new pose that reached the robot: frame received -> first application, ms."""
+    def latencies_ms(self, path: str, until: str = "applied", since: str = "frame") -> list[float]:
+        """Per new pose that got that far: ``since`` (frame received, or the command computed from
+        it published) -> ``until`` (command published, or first applied by robot-driver), ms."""
         with self.lock:
-            applied = [self.applied_ns[f"{path}/{s}"] for s in SIDES]
-            return [(t - self.frame_rx_ns[seq]) * 1e-6 for a in applied for seq, t in a.items()
-                    if seq in self.frame_rx_ns]
+            stage = {"applied": self.applied_ns, "command": self.command_ns}
+            out = []
+            for s in SIDES:
+                start = self.frame_rx_ns if since == "frame" else stage[since][f"{path}/{s}"]
+                out += [(t - start[seq]) * 1e-6 for seq, t in stage[until][f"{path}/{s}"].items() if seq in start]
+            return out
 
 
 def _glove_boards(tmp: Path) -> tuple[list[ProcessSpec], list[str]]:
@@ -206,6 +212,9 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus, restar
         "rates_hz": {k: round(v, 1) for k, v in trace.rates().items()},
         "latency_ms": {path: {"p50": _pct(x, 50), "p99": _pct(x, 99), "n": len(x)} for path, x in
                        (("hand", hand), ("arm", arm))},
+        # the two stages of each path: frame -> command published, command -> applied
+        "stages_ms": {f"{path}/{a}->{b}": _pct(trace.latencies_ms(path, until=b, since=a), 50)
+                      for path in ("hand", "arm") for a, b in (("frame", "command"), ("command", "applied"))},
         "frames": frames,
         "frames_reaching_robot": reached,
         "solver_ms": {
@@ -258,6 +267,7 @@ def _print(s: dict[str, Any]) -> None:
         lat = s["latency_ms"][path]
         print(f"latency {path:<5}     Vision Pro frame received -> applied by robot-driver: p50 {_fmt(lat['p50'], ' ms')}, "
               f"p99 {_fmt(lat['p99'], ' ms')} ({lat['n']} poses; {s['frames_reaching_robot'][path]}/{s['frames']} frames)")
+    print("stages (p50)      " + ", ".join(f"{k} {_fmt(v, ' ms')}" for k, v in s["stages_ms"].items()))
     for svc, sides in s["solver_ms"].items():
         print(f"solver {svc:<14} " + ", ".join(f"{side} p50 {_fmt(v[0], ' ms')} p99 {_fmt(v[1], ' ms')}"
                                               for side, v in sides.items()))
