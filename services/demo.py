@@ -155,7 +155,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
                                       "--port", str(avp_port), "--script", script, "--loop")),
     ]
     say(f"starting {len(specs)} processes through router {endpoint}"
-        + ("" if boards else " (no AVR toolchain: haptics without the emulated glove)"))
+        + ("" if boards else " (no emulated glove: needs a checkout's firmware/ and the AVR toolchain)"))
     sup = Supervisor(specs, RestartPolicy(initial_s=0.5, max_s=2.0))
     trace = Trace()
     summary: dict[str, Any] = {"router": endpoint, "script": script, "emulated_glove": bool(boards)}
@@ -276,7 +276,7 @@ def _print(s: dict[str, Any]) -> None:
               f"closest spheres {_fmt(t['min_sphere_dist_mm'], ' mm')}, σmin {_fmt(t['sigma_min'])}")
     print(f"haptics           frames {s['haptic_frames']}, emulated glove boards: "
           + ("; ".join(f"{k}: connected={v['connected']}" for k, v in s["glove_boards"].items())
-             if s["emulated_glove"] else "none (no AVR toolchain)"))
+             if s["emulated_glove"] else "none (needs a checkout's firmware/ and the AVR toolchain: bash firmware/ci.sh)"))
     print(f"cpu (% of a core) {s['cpu_percent']}")
     if any(s["rejections"].values()):
         print(f"rejections        {s['rejections']}")
