@@ -47,15 +47,17 @@ class RequestError(BusError):
 class BusConfig(BaseModel):
     """Where and how a service joins the bus.
 
-    Precedence: ``zenoh_config`` file (else ``$ZENOH_CONFIG``, else Zenoh's defaults), then
-    ``mode``/``connect``/``listen`` when set. Multicast scouting stays off unless enabled here.
+    With a Zenoh config file (``zenoh_config``, else ``$ZENOH_CONFIG``) the file decides, and
+    ``mode``/``connect``/``listen`` override it only where they are set (not None). Without a
+    file, unset values mean a client of the router on ``tcp/127.0.0.1:7447``. Multicast
+    scouting stays off unless enabled here.
     """
 
     model_config = ConfigDict(extra="forbid")
 
-    mode: Literal["peer", "client", "router"] | None = "client"
-    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    listen: list[str] = Field(default_factory=list)
+    mode: Literal["peer", "client", "router"] | None = None
+    connect: list[str] | None = None
+    listen: list[str] | None = None
     zenoh_config: str | None = Field(default=None, description="Path of a Zenoh JSON5 config file")
     multicast_scouting: bool = False
     open_timeout_s: float = Field(default=5.0, gt=0, description="Give up joining after this long")
@@ -63,19 +65,28 @@ class BusConfig(BaseModel):
     def to_zenoh(self) -> zenoh.Config:
         path = self.zenoh_config or os.environ.get("ZENOH_CONFIG")
         cfg = zenoh.Config.from_file(path) if path else zenoh.Config()
-        if self.mode is not None:
-            cfg.insert_json5("mode", json.dumps(self.mode))
-        if self.connect:
-            cfg.insert_json5("connect/endpoints", json.dumps(self.connect))
+        mode, connect = self.mode, self.connect
+        if not path:
+            mode, connect = mode or DEFAULT_MODE, DEFAULT_CONNECT if connect is None else connect
+        if mode is not None:
+            cfg.insert_json5("mode", json.dumps(mode))
+        if connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(connect))
         if self.listen:
             cfg.insert_json5("listen/endpoints", json.dumps(self.listen))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         cfg.insert_json5("scouting/delay", "0")
         # Stamp every sample at the source: receivers can measure age without trusting payloads.
         cfg.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
-        if self.mode == "client" and self.connect:
+        if json.loads(cfg.get_json("mode")) == "client":
+            # bounded joins: the service lifecycle retries, and SIGTERM must not wait on a join
             cfg.insert_json5("connect/timeout_ms", json.dumps(int(self.open_timeout_s * 1000)))
         return cfg
+
+
+#: Without a Zenoh config file: a client of the router on this host.
+DEFAULT_MODE = "client"
+DEFAULT_CONNECT = ["tcp/127.0.0.1:7447"]
 
 
 # --------------------------------------------------------------------------- QoS
@@ -204,7 +215,8 @@ class Bus:
         try:
             session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:
-            raise BusError(f"cannot join the bus ({config.mode}, connect={config.connect}): {exc}") from exc
+            raise BusError(f"cannot join the bus (mode {config.mode or 'from config'}, "
+                           f"connect={config.connect}): {exc}") from exc
         return cls(session, name, counters)
 
     # -- context manager: sessions are always closed (zenoh-python hangs at exit otherwise)

@@ -158,6 +158,12 @@ def test_bus_config_precedence_file_then_overrides_and_scouting_off(tmp_path, mo
     overridden = BusConfig(mode="client", connect=["tcp/127.0.0.1:2"], zenoh_config=str(file)).to_zenoh()
     assert json.loads(overridden.get_json("mode")) == "client"
     assert json.loads(overridden.get_json("connect/endpoints")) == ["tcp/127.0.0.1:2"]
+    # bunny's own defaults never override a file: only what is set does
+    assert json.loads(BusConfig().to_zenoh().get_json("connect/endpoints")) == ["tcp/127.0.0.1:1"]
+    monkeypatch.delenv("ZENOH_CONFIG")
+    plain = BusConfig().to_zenoh()  # no file: a client of the router on this host
+    assert json.loads(plain.get_json("mode")) == "client"
+    assert json.loads(plain.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
 
 
 def test_a_client_reconnects_after_a_router_restart(router: InProcessRouter) -> None:

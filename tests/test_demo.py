@@ -11,11 +11,12 @@ from mcap.reader import make_reader
 
 
 def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_path: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "5",
+    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "8",
                           "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=240)
-    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip(), out.stderr[-3000:]
     s = json.loads(out.stdout.strip().splitlines()[-1])
-    assert s["ok"]
+    assert s["ok"], {k: s.get(k) for k in ("alive", "frames", "frames_reaching_robot", "recording", "exit_codes")}
+    assert out.returncode == 0
     assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
             "recorder"} <= set(s["alive"])
     assert s["rates_hz"]["bunny/vision/hands"] > 60  # ~90 new poses a second from the simulated headset

@@ -17,7 +17,7 @@ class Router(Service[RouterConfig]):
     def start(self) -> None:
         if self.config.bus.mode != "router":
             raise ValueError(f"the router service needs bus.mode=router, got {self.config.bus.mode}")
-        self.log.info("listening on %s", ", ".join(self.config.bus.listen) or "(zenoh default)")
+        self.log.info("listening on %s", ", ".join(self.config.bus.listen or []) or "(from the Zenoh config)")
 
     def gauges(self) -> dict[str, float]:
         transports = list(self.bus.session.info.transports())
