@@ -22,6 +22,18 @@ from typing import Any
 from bunny.bus import Bus, BusConfig
 
 
+def wait_for(predicate: Callable[[], object], timeout_s: float = 5.0,
+             what: str | Callable[[], str] = "condition", poll_s: float = 0.01) -> float:
+    """Poll ``predicate`` until it is true; returns the seconds it took. Raises TimeoutError
+    naming ``what`` (a string, or a function called at the timeout for a detailed message)."""
+    t0 = time.monotonic()
+    while not predicate():
+        if time.monotonic() - t0 > timeout_s:
+            raise TimeoutError(f"timed out after {timeout_s:g} s waiting for {what() if callable(what) else what}")
+        time.sleep(poll_s)
+    return time.monotonic() - t0
+
+
 def free_tcp_port() -> int:
     """A loopback TCP port that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -13,19 +13,11 @@ from bunny import keys
 from bunny.bus import CONTROL, BusConfig, RequestError
 from bunny.codec import encode
 from bunny.messages import ArmJointCommand, ClutchRequest, CommandReply, TactileFrame
-from bunny.testing import InProcessRouter
+from bunny.testing import InProcessRouter, wait_for
 
 
 def _cmd(i: float) -> ArmJointCommand:
     return ArmJointCommand(side="left", stamp_ns=time.time_ns(), source_seq=int(i), q_rad=np.full(7, i))
-
-
-def _wait(predicate, timeout_s: float = 5.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise TimeoutError("condition not reached")
-        time.sleep(0.005)
 
 
 def test_typed_messages_flow_from_publisher_to_subscriber(router: InProcessRouter) -> None:
@@ -33,10 +25,10 @@ def test_typed_messages_flow_from_publisher_to_subscriber(router: InProcessRoute
     got = []
     rx.subscribe(keys.arm_command("left"), ArmJointCommand, got.append)
     pub = tx.publisher(keys.arm_command("left"), ArmJointCommand, qos=CONTROL)
-    _wait(lambda: pub.has_subscribers)
+    wait_for(lambda: pub.has_subscribers)
     for i in range(10):
         pub.put(_cmd(i))
-    _wait(lambda: len(got) == 10)
+    wait_for(lambda: len(got) == 10)
     assert [r.msg.source_seq for r in got] == list(range(10))
     assert all(r.sent_ns is not None and r.sent_ns <= r.received_ns + 5_000_000 for r in got)
     assert rx.counters.get(f"received/{keys.arm_command('left')}") == 10
@@ -55,14 +47,14 @@ def test_malformed_payloads_are_counted_and_dropped_and_the_subscriber_survives(
     got = []
     rx.subscribe(key, ArmJointCommand, got.append)
     pub = tx.publisher(key, ArmJointCommand)
-    _wait(lambda: pub.has_subscribers)
+    wait_for(lambda: pub.has_subscribers)
     raw = tx.session.declare_publisher(key)
     bad = [b"", b"garbage", encode(_cmd(1))[:-3], encode(TactileFrame(side="left", stamp_ns=1, seq=0,
                                                                       fsr_counts=np.zeros(30, np.uint16)))]
     for payload in bad:
         raw.put(payload)
     pub.put(_cmd(5))
-    _wait(lambda: len(got) == 1)
+    wait_for(lambda: len(got) == 1)
     assert got[0].msg.source_seq == 5
     assert rx.counters.get(f"rejected/{key}") == len(bad)
 
@@ -79,10 +71,10 @@ def test_a_raising_callback_is_counted_and_does_not_stop_delivery(router: InProc
 
     rx.subscribe(key, ArmJointCommand, flaky)
     pub = tx.publisher(key, ArmJointCommand)
-    _wait(lambda: pub.has_subscribers)
+    wait_for(lambda: pub.has_subscribers)
     pub.put(_cmd(0))
     pub.put(_cmd(1))
-    _wait(lambda: seen == [0, 1])
+    wait_for(lambda: seen == [0, 1])
     assert rx.counters.get(f"callback_error/{key}") == 1
 
 
@@ -92,10 +84,10 @@ def test_latest_returns_only_the_newest_valid_message_without_blocking(router: I
     latest = rx.latest(key, ArmJointCommand)
     assert latest.get() is None
     pub = tx.publisher(key, ArmJointCommand)
-    _wait(lambda: pub.has_subscribers)
+    wait_for(lambda: pub.has_subscribers)
     for i in range(50):
         pub.put(_cmd(i))
-    _wait(lambda: latest.get() is not None and latest.get().msg.source_seq == 49)  # type: ignore[union-attr]
+    wait_for(lambda: latest.get() is not None and latest.get().msg.source_seq == 49)  # type: ignore[union-attr]
     tx.session.put(key, b"not a message")  # a bad newest sample keeps the last good one
     time.sleep(0.05)
     got = latest.get()
@@ -130,9 +122,9 @@ def test_liveliness_tokens_appear_and_vanish_with_their_session(router: InProces
     watcher.watch_alive(keys.ALL_ALIVE, lambda k, alive: events.append((k, alive)))
     svc = router.client("svc")
     svc.declare_alive(keys.alive("arm-control", "lab1"))
-    _wait(lambda: ("bunny/@alive/arm-control/lab1", True) in events)
+    wait_for(lambda: ("bunny/@alive/arm-control/lab1", True) in events)
     svc.close()
-    _wait(lambda: ("bunny/@alive/arm-control/lab1", False) in events)
+    wait_for(lambda: ("bunny/@alive/arm-control/lab1", False) in events)
 
 
 def test_control_and_health_keys_stay_out_of_a_data_subscription(router: InProcessRouter) -> None:
@@ -142,7 +134,7 @@ def test_control_and_health_keys_stay_out_of_a_data_subscription(router: InProce
     time.sleep(0.05)
     for key in (keys.stats("x", "y"), keys.rpc("x", "y"), keys.alive("x", "y"), keys.tactile("left")):
         tx.session.put(key, b"x")
-    _wait(lambda: len(seen) >= 1)
+    wait_for(lambda: len(seen) >= 1)
     time.sleep(0.1)
     assert seen == [keys.tactile("left")]
 
@@ -173,13 +165,13 @@ def test_a_client_reconnects_after_a_router_restart(router: InProcessRouter) -> 
     got = []
     rx.subscribe(key, ArmJointCommand, got.append)
     pub = tx.publisher(key, ArmJointCommand)
-    _wait(lambda: pub.has_subscribers)
+    wait_for(lambda: pub.has_subscribers)
     router._router.close()  # type: ignore[union-attr]
     with InProcessRouter(port=port):
         def delivered() -> bool:
             pub.put(_cmd(len(got)))
             return len(got) > 0
-        _wait(delivered, timeout_s=15)
+        wait_for(delivered, timeout_s=15)
 
 
 def test_callbacks_run_on_zenoh_threads_one_at_a_time(router: InProcessRouter) -> None:
@@ -198,10 +190,10 @@ def test_callbacks_run_on_zenoh_threads_one_at_a_time(router: InProcessRouter) -
 
     rx.subscribe(key, ArmJointCommand, slow)
     pub = tx.publisher(key, ArmJointCommand)
-    _wait(lambda: pub.has_subscribers)
+    wait_for(lambda: pub.has_subscribers)
     for i in range(20):
         pub.put(_cmd(i))
-    _wait(lambda: len(n) == 20)
+    wait_for(lambda: len(n) == 20)
     assert overlaps == []
 
 

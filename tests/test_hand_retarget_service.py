@@ -14,7 +14,7 @@ from bunny.human_hand import blend, fist, joint_poses, open_hand, pinch
 from bunny.messages import HandJointCommand, HandPose, HandTrackingFrame, ServiceStats
 from bunny.robots import HAND_ACTIVE_JOINT_NAMES, HAND_JOINT_NAMES, pip_exact_joint
 from bunny.service import ServiceThread
-from bunny.testing import InProcessRouter, ServiceProcess
+from bunny.testing import InProcessRouter, ServiceProcess, wait_for
 from bunny_services.hand_retarget.config import HandRetargetConfig
 from bunny_services.hand_retarget.service import HandRetarget
 
@@ -50,15 +50,6 @@ def config(router: InProcessRouter) -> HandRetargetConfig:
     return HandRetargetConfig(bus=router.client_config(), instance="test", stats_period_s=0.3)
 
 
-def wait_for(predicate, timeout_s: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return bool(predicate())
-
-
 def test_frames_in_commands_out_for_both_hands_at_the_input_rate_with_solve_stats(router: InProcessRouter) -> None:
     bus = router.client("operator")
     got = Collector()
@@ -81,11 +72,11 @@ def test_frames_in_commands_out_for_both_hands_at_the_input_rate_with_solve_stat
         # A frame the worker could not get to before the next one came is skipped and counted
         # (latest wins); on this shared 2-core machine (router, service and this test in one
         # process) allow a fifth of them to be.
-        enough = wait_for(lambda: len(got.commands["left"]) >= n * 0.8 and len(got.commands["right"]) >= n * 0.8)
-        assert wait_for(lambda: any("right/solve_ms_p50" in s.gauges for s in got.stats))
-        assert enough, (f"{len(got.commands['left'])}/{len(got.commands['right'])} commands for {n} frames "
-                        f"sent in {sent_s:.2f} s; service counters {got.stats[-1].counters}")
-    assert wait_for(lambda: any(s.state == "stopping" for s in got.stats))  # the final stats
+        wait_for(lambda: len(got.commands["left"]) >= n * 0.8 and len(got.commands["right"]) >= n * 0.8,
+                 what=lambda: (f"{len(got.commands['left'])}/{len(got.commands['right'])} commands for {n} "
+                               f"frames sent in {sent_s:.2f} s; service counters {got.stats[-1].counters}"))
+        wait_for(lambda: any("right/solve_ms_p50" in s.gauges for s in got.stats))
+    wait_for(lambda: any(s.state == "stopping" for s in got.stats))  # the final stats
     with got.lock:
         for side in ("left", "right"):
             cmds = got.commands[side]
@@ -122,12 +113,12 @@ def test_an_untracked_hand_holds_its_last_command_and_is_counted(router: InProce
         for seq in range(40):
             pub.put(frame(seq, angles))
             time.sleep(1 / RATE_HZ)
-        assert wait_for(lambda: len(got.commands["right"]) >= 20)  # (a loaded machine skips some)
+        wait_for(lambda: len(got.commands["right"]) >= 20)  # (a loaded machine skips some)
         for seq in range(40, 60):  # right hand lost (and shown open); left still tracked
             pub.put(frame(seq, {"left": fist(), "right": open_hand()}, {"left": True, "right": False}))
             time.sleep(1 / RATE_HZ)
-        assert wait_for(lambda: sum(c.source_seq >= 40 for c in got.commands["right"]) >= 10)
-        assert wait_for(lambda: any(s.counters.get("right/held_untracked", 0) >= 10 for s in got.stats))
+        wait_for(lambda: sum(c.source_seq >= 40 for c in got.commands["right"]) >= 10)
+        wait_for(lambda: any(s.counters.get("right/held_untracked", 0) >= 10 for s in got.stats))
     with got.lock:
         last = [c for c in got.commands["right"] if c.source_seq < 40][-1].q_active_rad
         held = [c for c in got.commands["right"] if c.source_seq >= 40]

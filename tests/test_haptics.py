@@ -19,7 +19,7 @@ from bunny import keys
 from bunny.messages import CalibrateRequest, CommandReply, HapticCommand, JointState, TactileFrame
 from bunny.robots import HAND_JOINT_NAMES
 from bunny.service import ServiceThread, load_config
-from bunny.testing import InProcessRouter, ServiceProcess
+from bunny.testing import InProcessRouter, ServiceProcess, wait_for
 from bunny_services.haptics_driver.calibration import (
     Baseline,
     CalibrationError,
@@ -429,13 +429,6 @@ def collect(bus, side: str = "right") -> list[HapticCommand]:  # type: ignore[no
     got: list[HapticCommand] = []
     bus.subscribe(keys.haptic_command(side), HapticCommand, lambda r: got.append(r.msg))
     return got
-
-
-def wait_for(pred, timeout_s: float = 5.0, what: str = "condition") -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.01)
 
 
 def test_service_calibrates_at_start_then_maps_a_contact_to_its_motor(router: InProcessRouter, tmp_path: Path) -> None:

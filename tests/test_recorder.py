@@ -29,6 +29,7 @@ from bunny.messages import (
 )
 from bunny.service import ServiceThread
 from bunny.testing import InProcessRouter
+from bunny.testing import wait_for as _wait_for
 from bunny_services.recorder.config import RecorderConfig
 from bunny_services.recorder.episode_file import read_episode
 from bunny_services.recorder.episodes import EpisodeManager
@@ -42,6 +43,11 @@ from bunny_services.recorder.writer import EpisodeWriter, Item, WriterSettings
 FOXGLOVE_SCHEMAS = {"foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.CompressedImage"}
 
 
+def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> float:  # type: ignore[no-untyped-def]
+    """The shared wait with this file's 10 s default (writer threads on a loaded machine)."""
+    return _wait_for(predicate, timeout_s, what)
+
+
 def sample_messages() -> list[tuple[str, Message]]:
     """One message of every stream of the system mix, plus status and stats."""
     now = time.time_ns()
@@ -50,13 +56,6 @@ def sample_messages() -> list[tuple[str, Message]]:
     out.append(("bunny/x/stats", ServiceStats(service="a", instance="b", stamp_ns=now, uptime_s=1.0,
                                               state="running", counters={"c": 1}, gauges={"g": 0.5})))
     return out
-
-
-def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
 
 
 # ----------------------------------------------------------------------------- JSON form

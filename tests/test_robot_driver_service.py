@@ -22,7 +22,7 @@ from bunny.messages import (
     TactileFrame,
 )
 from bunny.service import ServiceThread
-from bunny.testing import InProcessRouter, ServiceProcess
+from bunny.testing import InProcessRouter, ServiceProcess, wait_for
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.service import RobotDriver
 
@@ -38,13 +38,6 @@ def collect(bus, key, cls):  # type: ignore[no-untyped-def]
     got: list = []
     bus.subscribe(key, cls, lambda r: got.append((time.monotonic(), r.msg)))
     return got
-
-
-def wait_for(pred, timeout_s: float = 5.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
 
 
 def test_commands_in_applied_commands_states_and_touch_out_at_their_rates(router: InProcessRouter) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ import pytest
 from bunny import keys
 from bunny.bus import CONTROL, Bus, BusConfig, BusError, Received
 from bunny.messages import ArmJointCommand, JointState, ServiceStats
-from bunny.testing import ServiceProcess, free_tcp_port
+from bunny.testing import ServiceProcess, free_tcp_port, wait_for
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 CERT_DIR_IN_CONFIGS = "/etc/bunny/tls/"
@@ -96,11 +96,13 @@ def collect(bus: Bus, key: str, cls: type, into: list | None = None) -> list[Rec
     return got
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.02)
+def publish_states(bus: Bus, n: int) -> None:
+    """``n`` left-arm joint states from ``bus``'s identity."""
+    pub = bus.publisher(keys.joint_state("left"), JointState)
+    z7, z10 = np.zeros(7), np.zeros(10)
+    for seq in range(n):
+        pub.put(JointState(side="left", stamp_ns=time.time_ns(), seq=seq, arm_q_rad=z7, arm_dq_rad_s=z7,
+                           arm_effort_nm=z7, hand_q_rad=z10, hand_dq_rad_s=z10, hand_effort=z10))
 
 
 # --------------------------------------------------------------------------- who may join
@@ -108,11 +110,7 @@ def test_a_member_identity_joins_and_exchanges_data(secure: SecureBus) -> None:
     with secure.open("monitor") as observer, secure.open("robot-driver") as robot:
         states = collect(observer, keys.joint_state("left"), JointState)
         time.sleep(0.3)
-        pub = robot.publisher(keys.joint_state("left"), JointState)
-        z7, z10 = np.zeros(7), np.zeros(10)
-        for seq in range(5):
-            pub.put(JointState(side="left", stamp_ns=time.time_ns(), seq=seq, arm_q_rad=z7, arm_dq_rad_s=z7,
-                               arm_effort_nm=z7, hand_q_rad=z10, hand_dq_rad_s=z10, hand_effort=z10))
+        publish_states(robot, 5)
         wait_for(lambda: len(states) == 5, 3.0)
 
 
@@ -149,11 +147,7 @@ def test_a_valid_certificate_that_no_policy_names_sees_nothing(secure: SecureBus
         seen_by_intruder = collect(intruder, keys.joint_state("left"), JointState)
         seen_by_monitor = collect(observer, keys.joint_state("left"), JointState)
         time.sleep(0.3)
-        pub = robot.publisher(keys.joint_state("left"), JointState)
-        z7, z10 = np.zeros(7), np.zeros(10)
-        for seq in range(10):
-            pub.put(JointState(side="left", stamp_ns=time.time_ns(), seq=seq, arm_q_rad=z7, arm_dq_rad_s=z7,
-                               arm_effort_nm=z7, hand_q_rad=z10, hand_dq_rad_s=z10, hand_effort=z10))
+        publish_states(robot, 10)
         wait_for(lambda: len(seen_by_monitor) == 10, 3.0)
         time.sleep(0.2)
         assert seen_by_intruder == []

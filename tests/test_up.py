@@ -14,7 +14,7 @@ import pytest
 from bunny import keys
 from bunny.bus import Bus, BusConfig
 from bunny.messages import JointState
-from bunny.testing import free_tcp_port
+from bunny.testing import free_tcp_port, wait_for
 from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, stack
 
 
@@ -31,15 +31,6 @@ def test_the_stack_starts_the_router_first_and_joins_everyone_to_it() -> None:
     assert [s.name for s in specs] == ["router", "robot-driver", "recorder"]
     assert specs[0].command[-2:] == ("--listen", "tcp/127.0.0.1:1")
     assert specs[1].command[-4:] == ("--connect", "tcp/127.0.0.1:1", "--set", "sim.realtime=true")
-
-
-def _wait(predicate, timeout_s: float) -> float:  # type: ignore[no-untyped-def]
-    t0 = time.monotonic()
-    while not predicate():
-        if time.monotonic() - t0 > timeout_s:
-            raise TimeoutError("condition not reached")
-        time.sleep(0.02)
-    return time.monotonic() - t0
 
 
 @pytest.fixture
@@ -62,7 +53,7 @@ def supervised():  # type: ignore[no-untyped-def]
     poller = threading.Thread(target=poll, daemon=True)
     poller.start()
     try:
-        _wait(lambda: {"router", "robot-driver", "monitor"} <= alive and len(states) > 10, 60)
+        wait_for(lambda: {"router", "robot-driver", "monitor"} <= alive and len(states) > 10, 60)
         yield sup, states, alive
     finally:
         stop_polling.set()
@@ -76,22 +67,22 @@ def test_kill_9_of_one_service_restarts_it_and_the_others_keep_running(supervise
     sup, states, alive = supervised
     before = sup.pids()
     os.kill(before["monitor"], signal.SIGKILL)
-    _wait(lambda: sup.pids()["monitor"] not in (None, before["monitor"]), 10)
-    _wait(lambda: "monitor" in alive, 20)
+    wait_for(lambda: sup.pids()["monitor"] not in (None, before["monitor"]), 10)
+    wait_for(lambda: "monitor" in alive, 20)
     after = sup.pids()
     assert after["router"] == before["router"] and after["robot-driver"] == before["robot-driver"]
     assert sup.restarts()["monitor"] == 1
     n = len(states)
-    _wait(lambda: len(states) > n + 50, 5)  # the robot never stopped publishing
+    wait_for(lambda: len(states) > n + 50, 5)  # the robot never stopped publishing
 
 
 def test_after_a_router_restart_every_service_reconnects_and_the_stream_resumes_within_2_s(supervised) -> None:  # type: ignore[no-untyped-def]
     sup, states, _ = supervised
     before = sup.pids()
     os.kill(before["router"], signal.SIGKILL)
-    _wait(lambda: sup.pids()["router"] not in (None, before["router"]), 10)
+    wait_for(lambda: sup.pids()["router"] not in (None, before["router"]), 10)
     n = len(states)
-    resumed_after = _wait(lambda: len(states) > n + 10, 10)
+    resumed_after = wait_for(lambda: len(states) > n + 10, 10)
     assert resumed_after < 2.0 + 0.5, resumed_after  # + the new router's own start-up
     after = sup.pids()
     assert after["robot-driver"] == before["robot-driver"] and after["monitor"] == before["monitor"]
@@ -106,7 +97,7 @@ def test_bunny_up_stops_every_process_on_sigterm() -> None:
         with Bus.open(BusConfig(connect=[endpoint], open_timeout_s=20), "t") as bus:
             alive: set[str] = set()
             bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
-            _wait(lambda: {"router", "monitor"} <= alive, 30)
+            wait_for(lambda: {"router", "monitor"} <= alive, 30)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
         assert "stopped" in proc.stderr.read()  # type: ignore[union-attr]
