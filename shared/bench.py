@@ -261,21 +261,16 @@ def ping_loop(pub: Any, waiter: _PongWaiter, frame: HandTrackingFrame, count: in
     return rtts_ms, lost
 
 
-def run_bus(count: int, rate_hz: float, startup_timeout_s: float,
-            endpoint: str | None = None) -> dict[str, Any]:
-    """Round trips through an in-process router, or through the router at ``endpoint``."""
+def run_bus(count: int, rate_hz: float, startup_timeout_s: float) -> dict[str, Any]:
+    """Round trips through an in-process router."""
     frame = two_hand_frame()
     router = InProcessRouter()
     with tempfile.TemporaryFile() as echo_err:
         proc: subprocess.Popen[bytes] | None = None
-        bus: Bus | None = None
         try:
-            if endpoint is None:
-                router.start()
-                endpoint = router.endpoint
-                bus = router.client("bench")
-            else:
-                bus = Bus.open(BusConfig(connect=[endpoint]), "bench")
+            router.start()
+            endpoint = router.endpoint
+            bus = router.client("bench")
             waiter = _PongWaiter()
             bus.subscribe(PONG_KEY, HandTrackingFrame, waiter.on_pong)
             pub = bus.publisher(PING_KEY, HandTrackingFrame, qos=CONTROL)
@@ -290,9 +285,7 @@ def run_bus(count: int, rate_hz: float, startup_timeout_s: float,
             rtts_ms, lost = ping_loop(pub, waiter, frame, count, rate_hz)
         finally:
             echo_code = _stop_echo(proc) if proc is not None else None
-            if bus is not None:
-                bus.close()
-            router.stop()
+            router.stop()  # closes the bench's client too
     return {
         "benchmark": "bus",
         "message": "HandTrackingFrame",
