@@ -301,16 +301,23 @@ class Bus:
 
     def request(self, key: str, request: Message, reply_cls: type[R] = CommandReply,  # type: ignore[assignment]
                 *, timeout_s: float = 2.0) -> R:
-        """Send one request and return the first valid reply. Raises RequestError."""
-        replies = self.session.get(key, payload=encode(request), timeout=timeout_s,
-                                   encoding=encoding_of(type(request)))
-        for reply in replies:
-            if reply.ok is None:
-                raise RequestError(f"{key}: error reply: {reply.err.payload.to_string()}")
-            try:
-                return decode(reply.ok.payload.to_bytes(), reply_cls)
-            except DecodeError as exc:
-                raise RequestError(f"{key}: bad reply: {exc}") from exc
+        """Send one request and return the first valid reply. Raises RequestError.
+
+        Zenoh answers at once with nothing while no queryable is known for ``key`` (a service
+        still starting, or its declaration not yet propagated): the request is sent again until
+        ``timeout_s``. Nothing ran on the server in that case, so resending is safe.
+        """
+        payload, encoding = encode(request), encoding_of(type(request))
+        deadline = time.monotonic() + timeout_s
+        while (remaining_s := deadline - time.monotonic()) > 0:
+            for reply in self.session.get(key, payload=payload, timeout=remaining_s, encoding=encoding):
+                if reply.ok is None:
+                    raise RequestError(f"{key}: error reply: {reply.err.payload.to_string()}")
+                try:
+                    return decode(reply.ok.payload.to_bytes(), reply_cls)
+                except DecodeError as exc:
+                    raise RequestError(f"{key}: bad reply: {exc}") from exc
+            time.sleep(min(0.02, max(0.0, deadline - time.monotonic())))
         raise RequestError(f"{key}: no reply within {timeout_s} s (is the service running?)")
 
     # -- liveliness

@@ -62,6 +62,9 @@ class DutyEvent:
     level: str
 
 
+UART_BYTE_US = 10 * 1e6 / 115200  # one byte on the line at 115200 baud, 8N1
+
+
 class GloveSim:
     """firmware/sim/glove_sim running the built ELF; collects its output-change events."""
 
@@ -72,6 +75,7 @@ class GloveSim:
                                      text=True, bufsize=1)
         self.events: list[DutyEvent] = []
         self.rx_us: list[int] = []  # emulated times at which host bytes arrived
+        self.rx_n: list[int] = []  # how many bytes arrived each time
         self.marks: dict[str, int] = {}  # last t_avr_us of unplugged / plugged / injected
         self.lines: list[str] = []
         self._ready = threading.Event()
@@ -85,7 +89,9 @@ class GloveSim:
             if line.startswith("ready"):
                 self._ready.set()
             elif line.startswith("rx "):
-                self.rx_us.append(int(line.split()[1].split("=")[1]))
+                f = dict(kv.split("=", 1) for kv in line.split()[1:])
+                self.rx_us.append(int(f["t_avr_us"]))
+                self.rx_n.append(int(f["n"]))
             elif line.split(" ", 1)[0] in ("unplugged", "plugged", "injected"):
                 f = dict(kv.split("=", 1) for kv in line.split()[1:])
                 self.marks[line.split(" ", 1)[0]] = int(f["t_avr_us"])
@@ -235,8 +241,11 @@ def test_end_to_end_bus_driver_pty_emulated_board(router: InProcessRouter, glove
             # Unplug: the board's watchdog turns the motors off; the driver reconnects on replug.
             glove.command("unplug")
             off = glove.wait_duty((0, 0, 0, 0, 0), timeout_s=2.0)
-            last_rx = max(t for t in glove.rx_us if t <= glove.marks["unplugged"])
-            assert 250_000 <= off.t_avr_us - last_rx <= 252_000  # the board's watchdog
+            # The watchdog counts from the last frame the firmware finished reading: after the last
+            # bytes arrived, and before they had all crossed the 115200 baud line (10 bits a byte).
+            i = max(k for k, t in enumerate(glove.rx_us) if t <= glove.marks["unplugged"])
+            assert off.t_avr_us - glove.rx_us[i] >= 250_000  # the board's watchdog
+            assert off.t_avr_us - (glove.rx_us[i] + glove.rx_n[i] * UART_BYTE_US) <= 252_000
             wait_for(lambda: not driver.hands["right"].link.connected, 2, "driver notices the unplug")
             glove.command("plug")
             wait_for(lambda: glove.duty and glove.duty[0] > 100, 3, "motors back after replug")
