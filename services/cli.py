@@ -25,6 +25,7 @@ SERVICES = {
 }
 TOOLS = {
     "demo": ("bunny_services.demo", "the whole pipeline in simulation, recorded, with a summary"),
+    "eval": ("bunny_services.tasks.evaluate", "the simulated task suite: success, time, ΔQpos, safety; ours vs baseline"),
     "up": ("bunny_services.up", "run the services as supervised processes (restarted with backoff)"),
     "bench": ("bunny.bench", "benchmarks: 'bunny bench codec' and 'bunny bench bus'"),
     "schemas": ("bunny.schemagen", "regenerate schemas/ (JSON Schemas and the key table) or --check them"),

@@ -11,11 +11,17 @@ A field declares what it accepts with :class:`ArraySpec`::
 Validation checks dtype, shape (``None`` = any length on that axis), byte count and, unless
 ``allow_nonfinite``, that every value is finite. Decoded arrays are read-only views of the
 received bytes (no copy); copy before mutating.
+
+The codec validates all arrays of a message in one go with :class:`WireBatch` (the same checks,
+one numpy call per kind of check for all of them) and hands pydantic the checked arrays; the
+per-field validator below stays the reference, and names the failing field whenever the batch
+finds a problem.
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +32,8 @@ from pydantic_core import PydanticCustomError, core_schema
 
 #: Context key set by the codec: values must be in wire form, not Python conveniences.
 WIRE_CONTEXT = "bunny_wire"
+#: Context key set by the codec: ``{id(array): spec}`` of arrays a :class:`WireBatch` built.
+PREVALIDATED_CONTEXT = "bunny_prevalidated"
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +55,9 @@ class ArraySpec:
     _check_finite: bool = field(init=False, repr=False, compare=False)
     _dtype_str: str = field(init=False, repr=False, compare=False)
     _fixed_axes: tuple[tuple[int, int], ...] = field(init=False, repr=False, compare=False)
+    _itemsize: int = field(init=False, repr=False, compare=False)
+    _fixed_of: Any = field(init=False, repr=False, compare=False, default=None)
+    _fixed_values: Any = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         # Precomputed once: validation runs on every received message.
@@ -56,7 +67,13 @@ class ArraySpec:
         object.__setattr__(self, "_dtype_str", self.np_dtype.str)
         axes = tuple((i, n) for i, n in enumerate(self.shape) if n is not None)
         object.__setattr__(self, "_fixed_axes", axes)
+        # itemgetter: the fixed axes of a shape in one C call (a generator costs ~0.5 µs).
+        if axes:
+            object.__setattr__(self, "_fixed_of", operator.itemgetter(*(i for i, _ in axes)))
+            values = tuple(n for _, n in axes)
+            object.__setattr__(self, "_fixed_values", values if len(values) > 1 else values[0])
         object.__setattr__(self, "_check_finite", self.np_dtype.kind == "f" and not self.allow_nonfinite)
+        object.__setattr__(self, "_itemsize", self.np_dtype.itemsize)
         if self.homogeneous and self.np_dtype.str != "<f8":
             raise ValueError("homogeneous transforms are float64")
         if self.homogeneous and self.shape[-2:] != (4, 4):
@@ -106,7 +123,14 @@ class ArraySpec:
     def _validate(self, value: Any, info: core_schema.ValidationInfo) -> np.ndarray:
         if type(value) is dict:
             return self._from_wire(value)
-        if info.context and info.context.get(WIRE_CONTEXT):
+        context = info.context
+        if context:
+            # An array that a WireBatch built and checked against this very spec (msgpack
+            # never yields an ndarray, so nothing else can match).
+            prevalidated = context.get(PREVALIDATED_CONTEXT)
+            if prevalidated is not None and prevalidated.get(id(value)) is self:
+                return value
+        if context and context.get(WIRE_CONTEXT):
             raise PydanticCustomError(
                 "array_wire_form",
                 "expected an array map {{dtype, shape, data}}, got {kind}",
@@ -124,6 +148,13 @@ class ArraySpec:
         return arr
 
     def _from_wire(self, value: dict[str, Any]) -> np.ndarray:
+        shape, data = self._wire_parts(value)
+        flat = np.frombuffer(data, dtype=self.np_dtype)
+        self._check_values(flat)
+        return flat.reshape(shape)
+
+    def _wire_parts(self, value: dict[str, Any]) -> tuple[list[int], bytes]:
+        """Shape and data of a wire map after the structural checks (keys, dtype, shape, byte count)."""
         if len(value) != 3:
             raise PydanticCustomError(
                 "array_wire_form", "array map must have exactly dtype, shape, data; got {keys}",
@@ -141,28 +172,28 @@ class ArraySpec:
                 {"expected": self.np_dtype.str, "got": str(dtype)[:32]},
             )
         if shape != self._fixed_shape:  # fast path for fixed shapes; the full check otherwise
-            if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+            if not isinstance(shape, list) or not _non_negative_ints(shape):
                 raise PydanticCustomError(
                     "array_shape", "shape must be a list of non-negative ints, got {got}",
                     {"got": str(shape)[:64]},
                 )
-            self._check_shape(tuple(shape))
+            self._check_shape(shape)
         if type(data) is not bytes:
             raise PydanticCustomError(
                 "array_data", "data must be bytes, got {kind}", {"kind": type(data).__name__}
             )
-        n_bytes = self.np_dtype.itemsize * math.prod(shape)  # Python ints: no overflow
+        n_bytes = self._itemsize * math.prod(shape)  # Python ints: no overflow
         if len(data) != n_bytes:
             raise PydanticCustomError(
                 "array_data", "shape {shape} needs {need} bytes, got {got}",
                 {"shape": str(shape), "need": n_bytes, "got": len(data)},
             )
-        flat = np.frombuffer(data, dtype=self.np_dtype)
-        self._check_values(flat)
-        return flat.reshape(shape)
+        return shape, data
 
-    def _check_shape(self, shape: tuple[int, ...]) -> None:
-        if len(shape) != len(self.shape) or any(shape[i] != n for i, n in self._fixed_axes):
+    def _check_shape(self, shape: tuple[int, ...] | list[int]) -> None:
+        if len(shape) != len(self.shape) or (
+            self._fixed_axes and self._fixed_of(shape) != self._fixed_values  # type: ignore[misc]
+        ):
             raise PydanticCustomError(
                 "array_shape", "shape must be {expected}, got {got}",
                 {"expected": _shape_str(self.shape), "got": _shape_str(shape)},
@@ -183,16 +214,89 @@ class ArraySpec:
             raise PydanticCustomError(
                 "array_not_homogeneous", "last row of a 4x4 pose must be [0, 0, 0, 1]", {}
             )
-        if self.bounds is not None and flat.size:
-            low, high = self.bounds
-            if flat.min() < low or flat.max() > high:
-                raise PydanticCustomError(
-                    "array_bounds", "values must lie in [{low}, {high}], got [{min}, {max}]",
-                    {"low": low, "high": high, "min": flat.min().item(), "max": flat.max().item()},
-                )
+        if not self._in_bounds(flat):
+            low, high = self.bounds  # type: ignore[misc]
+            raise PydanticCustomError(
+                "array_bounds", "values must lie in [{low}, {high}], got [{min}, {max}]",
+                {"low": low, "high": high, "min": flat.min().item(), "max": flat.max().item()},
+            )
+
+    def _in_bounds(self, arr: np.ndarray) -> bool:
+        if self.bounds is None or not arr.size:
+            return True
+        low, high = self.bounds
+        return not (arr.min() < low or arr.max() > high)
 
 
 _LAST_ROW_BYTES = np.array([0.0, 0.0, 0.0, 1.0], dtype="<f8").tobytes()
+_F8 = np.dtype("<f8")
+_POSE_BYTES = np.dtype([("rows_0_to_2", "V96"), ("last_row", "V32")])  # one 4x4 float64 pose
+
+
+class WireBatch:
+    """Validates the arrays of one message layout (a fixed list of specs) in one go.
+
+    :meth:`validate` runs exactly the checks of each spec's field validator, but the value checks
+    once for all arrays: numpy's ~1 µs per call, not the data, is what small arrays cost, and a
+    two-hand frame has eight. Finiteness is checked on the joined bytes of all arrays of a dtype,
+    the homogeneous last rows on the joined bytes of all pose arrays.
+    """
+
+    def __init__(self, specs: tuple[ArraySpec, ...]) -> None:
+        self.specs = specs
+        finite: dict[np.dtype, list[int]] = {}
+        for i, spec in enumerate(specs):
+            if spec._check_finite:
+                finite.setdefault(spec.np_dtype, []).append(i)
+        # Indices of the arrays each check covers.
+        self._finite = [(dtype, tuple(ix)) for dtype, ix in finite.items()]
+        self._poses = tuple(i for i, spec in enumerate(specs) if spec.homogeneous)
+        self._bounded = tuple(i for i, spec in enumerate(specs) if spec.bounds is not None)
+
+    def validate(self, wires: list[Any]) -> list[np.ndarray] | None:
+        """The arrays of ``wires`` (one wire map per spec), or None if any of them is invalid.
+
+        None says only "something is wrong": the caller then runs the field validators, which
+        name the field and the problem.
+        """
+        arrays: list[np.ndarray] = []
+        datas: list[bytes] = []
+        try:
+            for spec, wire in zip(self.specs, wires, strict=True):
+                shape, data = spec._wire_parts(wire)
+                # One call instead of frombuffer + reshape; still a read-only view of ``data``.
+                arrays.append(np.ndarray(shape, spec.np_dtype, data))
+                datas.append(data)
+        except Exception:  # a structural problem (or a shape numpy refuses): the field path decides
+            return None
+        joined: dict[tuple[int, ...], bytes] = {}  # the poses are often all the finite arrays
+        for dtype, ix in self._finite:
+            buf = joined[ix] = _join(datas, ix)
+            # tobytes + find: ``.all()`` alone costs more than isfinite on a few kB.
+            if b"\0" in np.isfinite(np.frombuffer(buf, dtype)).tobytes():
+                return None
+        if self._poses:
+            buf = joined.get(self._poses) or _join(datas, self._poses)
+            # Pose arrays are whole C-order 4x4 blocks of 128 bytes, the last row their last 32;
+            # compared as bytes, like the field check (so -0.0 fails there and here).
+            last_rows = np.frombuffer(buf, _POSE_BYTES)["last_row"]
+            if last_rows.tobytes() != _LAST_ROW_BYTES * len(last_rows):
+                return None
+        for i in self._bounded:
+            if not self.specs[i]._in_bounds(arrays[i]):
+                return None
+        return arrays
+
+
+def _join(datas: list[bytes], ix: tuple[int, ...]) -> bytes:
+    return b"".join(datas if len(ix) == len(datas) else [datas[i] for i in ix])
+
+
+def _non_negative_ints(shape: list[Any]) -> bool:
+    for n in shape:  # a plain loop: 3x faster than all() over a generator
+        if type(n) is not int or n < 0:
+            return False
+    return True
 
 
 def _first_nonfinite(flat: np.ndarray) -> str:

@@ -53,6 +53,7 @@ def haptic_command(side: Side) -> str:
 
 
 RECORDER_STATUS = f"{ROOT}/recorder/status"
+SIM_SCENE = f"{ROOT}/sim/scene"
 
 # ---------------------------------------------------------------- control and health
 def rpc(service: str, method: str) -> str:
@@ -107,6 +108,7 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec(camera("{name}"), m.CameraFrame, "robot-driver", ("recorder",), "~30 (optional)"),
     KeySpec(haptic_command(_SIDE), m.HapticCommand, "haptics-driver",  # type: ignore[arg-type]
             ("recorder",), ">= 100"),
+    KeySpec(SIM_SCENE, m.SceneState, "robot-driver (simulation)", ("bunny eval", "recorder"), "50"),
     KeySpec(RECORDER_STATUS, m.EpisodeStatus, "recorder", ("bunny record",), "2"),
     KeySpec(rpc("arm-control", "init"), m.ArmInitRequest, "operator tools", ("arm-control",),
             "on demand", "rpc", m.CommandReply),

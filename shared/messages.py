@@ -230,13 +230,42 @@ class ClutchRequest(Message):
     engaged: bool
 
 
+class ObjectPlacement(_Model):
+    """Where one simulated object starts: position (m) and orientation (quaternion w, x, y, z) in the world."""
+
+    name: Name
+    pos_m: Annotated[np.ndarray, ArraySpec("float64", (3,))]
+    quat_wxyz: Annotated[np.ndarray, ArraySpec("float64", (4,))] = Field(
+        description="Normalised by the reader; a norm far from 1 is rejected there")
+
+
 class ResetRequest(Message):
-    """Reset the simulation; objects placed from ``seed`` (robot-driver)."""
+    """Reset the simulation; objects placed from ``seed`` (robot-driver), or exactly as ``layout``
+    says (objects it does not name are put away, off the table)."""
 
     SCHEMA = "bunny.ResetRequest"
-    VERSION = (1, 0)
+    VERSION = (1, 1)  # 1.1: layout
 
     seed: int | None = Field(default=None, ge=0, lt=2**32)
+    layout: list[ObjectPlacement] | None = Field(default=None, max_length=64)
+
+
+class BodyPose(_Model):
+    name: Name
+    T_world_body: Pose
+
+
+class SceneState(Message):
+    """Ground truth of the simulated scene (robot-driver, simulation only): the objects' body
+    frames and both arms' ee frames (``left_ee``, ``right_ee``: the frame arm-control targets)."""
+
+    SCHEMA = "bunny.SceneState"
+    VERSION = (1, 0)
+
+    stamp_ns: StampNs
+    seq: Seq
+    sim_time_s: float = Field(ge=0)
+    bodies: list[BodyPose] = Field(max_length=64)
 
 
 class EmergencyStopRequest(Message):
@@ -310,6 +339,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ArmInitRequest,
     ClutchRequest,
     ResetRequest,
+    SceneState,
     EmergencyStopRequest,
     CalibrateRequest,
     CommandReply,

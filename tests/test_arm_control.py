@@ -124,7 +124,7 @@ def assert_safe(ctl: ArmController, q_prev: np.ndarray, q: np.ndarray, q_other: 
     c, _ = ctl.checks(q, other_fine)
     assert c.self_m >= s.margin_m, c
     assert c.other_m >= s.margin_m, c
-    assert c.env_m >= s.margin_m, c
+    assert c.env_m >= s.env_margin_m, c
     if ctl.config.terms.singularity:
         assert c.sigma_min >= s.sigma_floor, c
 

@@ -143,7 +143,7 @@ def test_service_follows_the_wrists_and_obeys_clutch_init_and_staleness(router) 
     for name in ("left/solve_ms_p50", "left/min_sphere_dist_m", "left/sigma_min", "left/iterations",
                  "right/solve_ms_p99", "right/active_terms"):
         assert name in gauges, sorted(gauges)
-    assert gauges["left/min_sphere_dist_m"] >= cfg.safety.margin_m
+    assert gauges["left/min_sphere_dist_m"] >= min(cfg.safety.margin_m, cfg.safety.env_margin_m)
     assert stats[-1].counters.get("requests/clutch") == 2
 
 

@@ -5,7 +5,7 @@ Cost terms (``Σ`` of squared residuals, dimensionless "cost units"):
     L = w_pos·|p_ee − p_t|² + w_rot·θ²  (θ: angle of R_tᵀR_ee; exactly 4·w_rot·sin²(θ/2))
       + w_smooth·|q − q_prev|²
       + w_col·Σ_pairs max(0, d_act − d_ij)²        (self and arm-arm sphere pairs)
-      + w_env·Σ_spheres max(0, d_act_env − sdf_j)² (table, pedestal, floor)
+      + w_env·Σ_spheres max(0, d_act_env − sdf_j)² (table, pedestal, floor; d_act_env = env_margin + env_activation)
       + w_sin·a·max(0, 1 − m(q)/λ)²                 (m = √det(JJᵀ), a = 1 iff σ_min(J(q_prev)) < s_low)
 """
 
@@ -57,6 +57,9 @@ class Safety(_Strict):
 
     margin_m: float = Field(default=0.01, ge=0, description="min surface distance of any checked sphere pair / sphere-obstacle [m]")
     activation_m: float = Field(default=0.05, gt=0, description="hinge starts this far beyond the margin [m]")
+    # Grasping happens at the table: a wide hinge there would hold the hand centimetres above it.
+    env_margin_m: float = Field(default=0.005, ge=0, description="min surface distance of any moving sphere to table, pedestal, floor [m]")
+    env_activation_m: float = Field(default=0.01, gt=0, description="environment hinge starts this far beyond env_margin_m [m]")
     s_low: float = Field(default=0.05, gt=0, description="σ_min(J) below which the singularity term is on [m/rad, mixed]")
     manipulability_lambda: float = Field(default=0.01, gt=0, description="λ: m = √det(JJᵀ) at which the hinge vanishes")
     sigma_floor: float = Field(default=0.02, ge=0, description="hard floor on σ_min(J) when the singularity term is on")
@@ -72,7 +75,12 @@ class Safety(_Strict):
 
 
 class SolverConfig(_Strict):
-    kind: Literal["gauss_newton", "ipopt"] = Field(default="gauss_newton", description="gauss_newton: sqpmethod + qrqp with a Gauss-Newton Hessian")
+    kind: Literal["gauss_newton", "ipopt", "dls"] = Field(
+        default="gauss_newton", description="gauss_newton: sqpmethod + qrqp with a Gauss-Newton Hessian; "
+        "dls: the baseline of the public code (one damped-least-squares IK step per frame, no collision or "
+        "singularity handling, no safety filter; joint and speed bounds only)")
+    dls_damping: float = Field(default=0.05, gt=0, description="λ of dls: dq = Jᵀ(JJᵀ + λ²I)⁻¹ e")
+    dls_rot_weight_m: float = Field(default=0.1, gt=0, description="dls: metres one radian of orientation error counts as")
     codegen: bool = Field(default=True, description="generate C and compile it once (cached): gauss_newton the whole solver, ipopt its callbacks; no compiler: uncompiled")
     max_iter: int = Field(default=10, ge=1, le=200)
     tol: float = Field(default=1e-6, gt=0)
@@ -108,6 +116,6 @@ class ArmControlConfig(ServiceConfig):
 
     @model_validator(mode="after")
     def _paper_forms_need_ipopt(self) -> ArmControlConfig:
-        if self.solver.kind == "gauss_newton" and "paper" in (self.terms.ik_form, self.terms.collision_form):
-            raise ValueError("the paper's ik_form/collision_form are not least squares: use solver.kind=ipopt")
+        if self.solver.kind != "ipopt" and "paper" in (self.terms.ik_form, self.terms.collision_form):
+            raise ValueError("the paper's ik_form/collision_form need solver.kind=ipopt")
         return self

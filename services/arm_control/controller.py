@@ -14,6 +14,7 @@ violated quantity worse.
 from __future__ import annotations
 
 import functools
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,9 +90,9 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolve
                        terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0)
     opts = {"kind": solver.kind, "max_iter": solver.max_iter, "tol": solver.tol}
     key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen, solver.cache_dir)
-    # what the compiled library depends on (the GN key is unchanged so its existing caches stay valid)
+    # what the compiled library depends on (CODEGEN_VERSION: the objective's form and parameters)
     # (IPOPT's own options are runtime settings: its compiled callbacks depend on the problem only)
-    extra = opts if solver.kind == "gauss_newton" else {"kind": "ipopt", "callbacks": CODEGEN_VERSION}
+    extra = {**opts, "objective": CODEGEN_VERSION} if solver.kind == "gauss_newton" else {"kind": "ipopt", "callbacks": CODEGEN_VERSION}
     if key not in _SOLVERS:
         from pathlib import Path
 
@@ -147,7 +148,9 @@ class ArmController:
         self.config = config
         self.models = arm_models(side)
         self.other_models = arm_models("right" if side == "left" else "left")
-        self.solver, self.spec = get_solver(side, config.terms, config.solver)
+        self.dls = config.solver.kind == "dls"
+        if not self.dls:
+            self.solver, self.spec = get_solver(side, config.terms, config.solver)
         m = self.models.fine.model
         s = config.safety
         self.q_lo = m.q_min_rad + s.limit_inset_rad
@@ -181,15 +184,16 @@ class ArmController:
         else:
             d_other = np.array([np.inf])
         sig = sigma_min(self.models.fine.jac(q))
-        act = self.config.safety.margin_m + self.config.safety.activation_m
-        active = int((d_self < act).sum() + (d_env < act).sum() + (d_other < act).sum())
+        s = self.config.safety
+        act, act_env = s.margin_m + s.activation_m, s.env_margin_m + s.env_activation_m
+        active = int((d_self < act).sum() + (d_env < act_env).sum() + (d_other < act).sum())
         return Checks(float(d_self.min()), float(d_other.min()), float(d_env.min()), sig), active
 
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
         s = self.config.safety
         eps = 1e-9
         for now, before, floor in ((c.self_m, c_prev.self_m, s.margin_m), (c.other_m, c_prev.other_m, s.margin_m),
-                                   (c.env_m, c_prev.env_m, s.margin_m)):
+                                   (c.env_m, c_prev.env_m, s.env_margin_m)):
             if now < floor and now < before - eps:  # below the floor and not improving
                 return False
         if self.config.terms.singularity and c.sigma_min < s.sigma_floor and c.sigma_min < c_prev.sigma_min - eps:
@@ -221,11 +225,14 @@ class ArmController:
                            st.rot_err_rad, notes=("non-finite target: hold",))
         s, w = self.config.safety, self.config.weights
         lo, hi = self.bounds(q_prev, dt_s, startup)
+        if self.dls:
+            return self._dls_step(q_prev, T, lo, hi, other_fine)
         sig_prev = sigma_min(self.models.fine.jac(q_prev))
         sin_active = bool(self.config.terms.singularity and sig_prev < s.s_low)
         scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
                    "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
                    "sin_active": float(sin_active), "d_act_m": s.margin_m + s.activation_m,
+                   "d_act_env_m": s.env_margin_m + s.env_activation_m,
                    "lambda_sin": s.manipulability_lambda, "paper_pos": w.paper_pos_per_m,
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
         p = pack_params(q_prev=q_prev, T_target=T, scalars=scalars,
@@ -255,3 +262,27 @@ class ArmController:
         pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
         rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
         return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected)
+
+    def _dls_step(self, q_prev: np.ndarray, T: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                  other_fine: np.ndarray | None) -> ArmStep:
+        """The baseline: one damped-least-squares step towards the target (the public code's IK);
+        its checks are measured, never acted on."""
+        t0 = time.perf_counter()
+        sc = self.config.solver
+        kin = self.models.fine
+        T_now = kin.T_world_ee(q_prev)
+        R_err = T[:3, :3] @ T_now[:3, :3].T  # world-frame rotation still to go
+        angle = rotation_angle(R_err)
+        axis = np.array([R_err[2, 1] - R_err[1, 2], R_err[0, 2] - R_err[2, 0], R_err[1, 0] - R_err[0, 1]])
+        n = np.linalg.norm(axis)
+        w = axis / n * angle if n > 1e-9 else np.zeros(3)
+        e = np.r_[T[:3, 3] - T_now[:3, 3], sc.dls_rot_weight_m * w]
+        J = kin.jac(q_prev).copy()
+        J[3:] *= sc.dls_rot_weight_m
+        dq = J.T @ np.linalg.solve(J @ J.T + sc.dls_damping**2 * np.eye(6), e)
+        q_cmd = np.clip(q_prev + dq, lo, hi)
+        c, active = self.checks(q_cmd, other_fine)
+        T_cmd = kin.T_world_ee(q_cmd)
+        out = SolveOutput(q_cmd, 1, True, time.perf_counter() - t0, float(e @ e))
+        return ArmStep(q_cmd, out, c, 1.0, False, active, float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3])),
+                       rotation_angle(T[:3, :3].T @ T_cmd[:3, :3]))

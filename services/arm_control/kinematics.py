@@ -25,10 +25,11 @@ import numpy as np
 import pinocchio as pin
 
 from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, Side, load_pinocchio, load_spheres
+from bunny.robots import R_HANDBASE_EE as _R_HANDBASE_EE
 from bunny.robots.spheres import moving_body_parents, pairs_by_link
 
-#: Hand base frame -> operator-wrist-aligned ee frame (columns: ee axes in hand-base coordinates).
-R_HANDBASE_EE = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+#: Hand base frame -> operator-wrist-aligned ee frame (the common library's convention).
+R_HANDBASE_EE = np.array(_R_HANDBASE_EE)
 
 #: Links that never move (relative to the world) or only spin about the vertical base axis:
 #: their spheres are skipped against the world obstacles (they stand on the pedestal).

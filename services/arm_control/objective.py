@@ -9,7 +9,7 @@ The default forms are sums of squared residuals ``L = Σ r_k(q)²`` so a Gauss-N
 - collision (hinge): ``r_ij = √w_col max(0, d_act − d_ij)``, ``d_ij = |c_i − c_j| − r_i − r_j``, over
   this arm's pairs (same body and parent-child skipped) and pairs with the other arm's spheres
   (world positions given as a parameter: each arm sees the other's current command).
-- environment: ``r_j = √w_env max(0, d_act − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor.
+- environment: ``r_j = √w_env max(0, d_act_env − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor.
 - singularity: ``r = √w_sin · a · max(0, 1 − m(q)/λ)``, ``m = √det(JJᵀ)``; ``a`` ∈ {0, 1} is set per
   solve from σ_min(J(q_prev)) < s_low (the paper's trigger).
 
@@ -36,10 +36,12 @@ OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, floa
     (PEDESTAL_GEOM.center_m, PEDESTAL_GEOM.half_size_m),
 )
 FLOOR_Z = FLOOR_Z_M
+#: The moving body that carries the hand (its spheres ride on joint 7).
+HAND_BODY = "link7"
 
 #: Names of the scalar parameters, in order, after q_prev (7), p_t (3), R_t (9, column-major).
 SCALAR_PARAMS = ("w_pos", "w_rot", "w_smooth", "w_col", "w_env", "w_sin", "sin_active",
-                 "d_act_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps")
+                 "d_act_m", "d_act_env_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps")
 
 
 @dataclass(frozen=True)
@@ -129,15 +131,18 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
         else:
             scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
     if spec.environment:
+        # The hand works at the table: its coarse enclosing spheres (up to 7 cm) would hold it
+        # centimetres above it, so the hand (body link7) uses the fine spheres the safety check uses.
         envs = []
-        for i, s in enumerate(coarse.model.spheres):
-            if s.link in FIXED_HEIGHT_LINKS:
-                continue
-            c = C[:, i]
-            for center, half in OBSTACLE_BOXES:
-                envs.append(_box_sdf(c, center, half) - rad[i])
-            envs.append(c[2] - FLOOR_Z - rad[i])
-        res.append(ca.sqrt(sc["w_env"]) * ca.fmax(0, sc["d_act_m"] - ca.vertcat(*envs)))
+        for kinematics, use in ((coarse, lambda s: s.body != HAND_BODY), (kin, lambda s: s.body == HAND_BODY)):
+            for i, s in enumerate(kinematics.model.spheres):
+                if s.link in FIXED_HEIGHT_LINKS or not use(s):
+                    continue
+                c, r_i = kinematics.sphere_centers[:, i], kinematics.radii_m[i]
+                for center, half in OBSTACLE_BOXES:
+                    envs.append(_box_sdf(c, center, half) - r_i)
+                envs.append(c[2] - FLOOR_Z - r_i)
+        res.append(ca.sqrt(sc["w_env"]) * ca.fmax(0, sc["d_act_env_m"] - ca.vertcat(*envs)))
     if spec.singularity:
         m = ca.sqrt(ca.det(kin.J @ kin.J.T) + 1e-12)
         res.append(ca.sqrt(sc["w_sin"]) * sc["sin_active"] * ca.fmax(0, 1 - m / sc["lambda_sin"]))

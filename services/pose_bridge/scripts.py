@@ -98,8 +98,10 @@ def tremor_m(t: float, amplitude_mm: float, side: Side) -> np.ndarray:
     return amplitude_mm * 1e-3 / 3.0 * np.sin(2 * np.pi * _TREMOR_HZ * t + phase).sum(axis=1)
 
 
-def _hand(side: Side, t: float, tremor_mm: float, p_world: np.ndarray, R_world: np.ndarray,
-          angles: np.ndarray, visible: bool = True) -> HandState:
+def hand_state(side: Side, t: float, tremor_mm: float, p_world: np.ndarray, R_world: np.ndarray,
+               angles: np.ndarray, visible: bool = True) -> HandState:
+    """A human hand at a designed pose (robot-world axes) with a person's slow sway, a small
+    wobble, finger jitter and tremor added: what the Vision Pro would see."""
     sway = 0.004 * np.array([np.sin(0.7 * t), np.sin(0.9 * t + 1.0), np.sin(0.5 * t + 2.0)])
     p = np.asarray(p_world, dtype=np.float64) + sway + tremor_m(t, tremor_mm, side)
     wobble = _rot("x", 0.01 * np.sin(1.3 * t)) @ _rot("y", 0.01 * np.sin(1.1 * t + 0.5))
@@ -122,8 +124,8 @@ LEFT_REST = np.array([0.35, 0.20, 1.00])
 # ---------------------------------------------------------------------------- the scripts
 def _idle(t: float, tremor_mm: float) -> Scene:
     return Scene(
-        left=_hand("left", t, tremor_mm, LEFT_REST, PALM_DOWN, relaxed(), visible=t >= 0.3),
-        right=_hand("right", t, tremor_mm, RIGHT_REST, PALM_DOWN, relaxed(), visible=t >= 0.5),
+        left=hand_state("left", t, tremor_mm, LEFT_REST, PALM_DOWN, relaxed(), visible=t >= 0.3),
+        right=hand_state("right", t, tremor_mm, RIGHT_REST, PALM_DOWN, relaxed(), visible=t >= 0.5),
         T_avp_head=head_at(t))
 
 
@@ -135,8 +137,8 @@ def _cycle(t: float, period_s: float) -> float:
 def _grasp(t: float, tremor_mm: float) -> Scene:
     c = _cycle(max(t - 0.5, 0.0), 3.0)
     return Scene(
-        left=_hand("left", t, tremor_mm, LEFT_REST, palm_inward("left"), blend(open_hand(), fist(), c), t >= 0.2),
-        right=_hand("right", t, tremor_mm, RIGHT_REST, palm_inward("right"), blend(open_hand(), fist(), c), t >= 0.2),
+        left=hand_state("left", t, tremor_mm, LEFT_REST, palm_inward("left"), blend(open_hand(), fist(), c), t >= 0.2),
+        right=hand_state("right", t, tremor_mm, RIGHT_REST, palm_inward("right"), blend(open_hand(), fist(), c), t >= 0.2),
         T_avp_head=head_at(t))
 
 
@@ -144,8 +146,8 @@ def _pinch(t: float, tremor_mm: float) -> Scene:
     c_r = _cycle(max(t - 0.5, 0.0), 2.0)
     c_l = _cycle(max(t - 1.5, 0.0), 2.0)
     return Scene(
-        left=_hand("left", t, tremor_mm, LEFT_REST, palm_inward("left", 0.5), blend(relaxed(), pinch(), c_l), t >= 0.2),
-        right=_hand("right", t, tremor_mm, RIGHT_REST, palm_inward("right", 0.5), blend(relaxed(), pinch(), c_r), t >= 0.2),
+        left=hand_state("left", t, tremor_mm, LEFT_REST, palm_inward("left", 0.5), blend(relaxed(), pinch(), c_l), t >= 0.2),
+        right=hand_state("right", t, tremor_mm, RIGHT_REST, palm_inward("right", 0.5), blend(relaxed(), pinch(), c_r), t >= 0.2),
         T_avp_head=head_at(t))
 
 
@@ -156,8 +158,8 @@ def _reach_grasp(t: float, tremor_mm: float) -> Scene:
     grip = _path(t, [(0.0, 0.0), (0.5, 0.0), (1.5, -1.0), (2.0, -1.0), (3.0, 1.0), (6.0, 1.0), (7.0, 0.0)])
     angles = blend(open_hand(), fist(), float(grip)) if grip >= 0 else blend(open_hand(), spread(), float(-grip))
     return Scene(
-        left=_hand("left", t, tremor_mm, LEFT_REST, PALM_DOWN, relaxed(), t >= 0.2),
-        right=_hand("right", t, tremor_mm, p, palm_inward("right", float(roll)), angles, t >= 0.2),
+        left=hand_state("left", t, tremor_mm, LEFT_REST, PALM_DOWN, relaxed(), t >= 0.2),
+        right=hand_state("right", t, tremor_mm, p, palm_inward("right", float(roll)), angles, t >= 0.2),
         T_avp_head=head_at(t))
 
 
@@ -169,8 +171,8 @@ def _handover(t: float, tremor_mm: float) -> Scene:
     g_r = _path(t, [(1.5, 0.0), (2.5, 1.0), (5.0, 1.0), (6.0, 0.0)])
     g_l = _path(t, [(4.0, 0.0), (5.0, 1.0), (8.0, 1.0), (9.0, 0.0)])
     return Scene(
-        left=_hand("left", t, tremor_mm, p_l, palm_inward("left"), blend(open_hand(), fist(), float(g_l)), t >= 0.2),
-        right=_hand("right", t, tremor_mm, p_r, palm_inward("right"), blend(open_hand(), fist(), float(g_r)), t >= 0.2),
+        left=hand_state("left", t, tremor_mm, p_l, palm_inward("left"), blend(open_hand(), fist(), float(g_l)), t >= 0.2),
+        right=hand_state("right", t, tremor_mm, p_r, palm_inward("right"), blend(open_hand(), fist(), float(g_r)), t >= 0.2),
         T_avp_head=head_at(t))
 
 
@@ -184,8 +186,8 @@ def _tracking_loss(t: float, tremor_mm: float) -> Scene:
 
     circle = 0.05 * np.array([0.0, np.cos(1.5 * t), np.sin(1.5 * t)])
     return Scene(
-        left=_hand("left", t, tremor_mm, LEFT_REST + circle, PALM_DOWN, relaxed(), visible("left")),
-        right=_hand("right", t, tremor_mm, RIGHT_REST - circle, PALM_DOWN, relaxed(), visible("right")),
+        left=hand_state("left", t, tremor_mm, LEFT_REST + circle, PALM_DOWN, relaxed(), visible("left")),
+        right=hand_state("right", t, tremor_mm, RIGHT_REST - circle, PALM_DOWN, relaxed(), visible("right")),
         T_avp_head=head_at(t))
 
 

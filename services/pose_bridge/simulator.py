@@ -23,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent import futures
 from types import FrameType
 from typing import Protocol
@@ -134,14 +134,17 @@ class Stats:
 
 class Servicer(pb_grpc.HandTrackingServiceServicer):
     def __init__(self, config: SimulatorConfig, stop: threading.Event, stats: Stats,
-                 frames: list[ReplayFrame] | None) -> None:
+                 frames: list[ReplayFrame] | None, source: Callable[[], PoseSource] | None = None) -> None:
         self.config = config
         self.stop = stop
         self.stats = stats
         self.frames = frames
+        self.source = source
 
     def _source(self) -> PoseSource:
         cfg = self.config
+        if self.source is not None:
+            return self.source()
         if self.frames is not None:
             return ReplaySource(self.frames, loop=cfg.loop)
         return ScriptedSource(SCRIPTS[cfg.script], new_pose_hz=cfg.new_pose_hz, tremor_mm=cfg.tremor_mm,
@@ -204,8 +207,10 @@ class Servicer(pb_grpc.HandTrackingServiceServicer):
 class Simulator:
     """The server, embeddable (tests) or run by :func:`cli`."""
 
-    def __init__(self, config: SimulatorConfig) -> None:
-        if config.replay is None and config.script not in SCRIPTS:
+    def __init__(self, config: SimulatorConfig, source: Callable[[], PoseSource] | None = None) -> None:
+        """``source``: makes what each stream plays (a live operator, say) instead of the config's
+        script or replay."""
+        if source is None and config.replay is None and config.script not in SCRIPTS:
             raise ConfigError(f"unknown script {config.script!r}; available: {', '.join(SCRIPTS)}")
         self.config = config
         self.stop_event = threading.Event()
@@ -214,7 +219,7 @@ class Simulator:
         self._pool = futures.ThreadPoolExecutor(max_workers=config.max_streams + 2, thread_name_prefix="visionpro-sim")
         self._server = grpc.server(self._pool, maximum_concurrent_rpcs=config.max_streams)
         pb_grpc.add_HandTrackingServiceServicer_to_server(
-            Servicer(config, self.stop_event, self.stats, frames), self._server)
+            Servicer(config, self.stop_event, self.stats, frames, source), self._server)
         self._started = False
         self.port = self._server.add_insecure_port(f"{config.host}:{config.port}")
         if self.port == 0:

@@ -71,6 +71,7 @@ class SimConfig(_Section):
     home_q_rad: list[float] = Field(default_factory=lambda: [0.0, -0.6, 0.0, 0.9, 0.0, 1.5, 0.0],
                                     min_length=7, max_length=7, description="Arm pose after a reset")
     object_seed: int | None = Field(default=None, ge=0, description="Object placement at start (None: nominal)")
+    scene_hz: float = Field(default=50.0, ge=0, le=500, description="SceneState (objects, ee frames) rate; 0: off")
     max_catchup_steps: int = Field(default=50, ge=1, description="After a stall, drop time beyond this many steps")
     touch: TouchConfig = Field(default_factory=TouchConfig)
     cameras: CameraConfig = Field(default_factory=CameraConfig)

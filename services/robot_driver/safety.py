@@ -67,6 +67,9 @@ class JointGuard:
     mode: Mode = "idle"
     applied_rad: np.ndarray | None = None
     rejected: dict[str, int] = field(default_factory=dict)
+    #: Commands taken but not applied as sent: "limit" (outside the joint range), "speed" (faster
+    #: than v_max from the previous command).
+    clamped: dict[str, int] = field(default_factory=dict)
     _target_rad: np.ndarray | None = None
     _target_at_s: float = -np.inf
 
@@ -87,6 +90,12 @@ class JointGuard:
             return self._reject("not_finite")
         if self.mode == "estopped":
             return self._reject("estopped")
+        if np.any(q < self.limits.lower_rad) or np.any(q > self.limits.upper_rad):
+            self.clamped["limit"] = self.clamped.get("limit", 0) + 1
+        if self._target_rad is not None and now_s > self._target_at_s:
+            speed = np.abs(q - self._target_rad) / (now_s - self._target_at_s)
+            if np.any(speed > 1.05 * self.limits.v_max_rad_s):
+                self.clamped["speed"] = self.clamped.get("speed", 0) + 1
         self._target_rad = q.copy()
         self._target_at_s = now_s
         return None
@@ -170,6 +179,11 @@ class SafetyController:
     def tick(self, now_s: float, dt_s: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Applied (arm, hand) targets of every side for this tick."""
         return {s: (g.arm.step(now_s, dt_s), g.hand.step(now_s, dt_s)) for s, g in self.sides.items()}
+
+    def clamped(self) -> dict[str, int]:
+        """Counts of commands clamped on the way to the motors, ``<side>/<arm|hand>/<limit|speed>``."""
+        return {f"{side}/{part}/{reason}": n for side, g in self.sides.items()
+                for part, guard in (("arm", g.arm), ("hand", g.hand)) for reason, n in guard.clamped.items()}
 
     def rejected(self) -> dict[str, int]:
         """Counts of rejected commands, ``<side>/<arm|hand>/<reason>``."""

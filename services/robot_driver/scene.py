@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from bunny.robots import FSR_SITE_NAMES, build_mjcf, scene_names
+from bunny.robots import FSR_SITE_NAMES, HAND_LINK_NAMES, build_mjcf, scene_names
+from bunny.robots.description import FLOOR_Z_M
 
 DIGITS: tuple[str, ...] = ("index", "middle", "ring", "pinky", "thumb")  # FSR wire order
 
@@ -30,9 +31,15 @@ class ObjectSpec:
 OBJECTS: tuple[ObjectSpec, ...] = (
     ObjectSpec("box", (0.45, -0.25), 0.025),
     ObjectSpec("cup", (0.50, 0.25), 0.05),
-    ObjectSpec("toy", (0.60, 0.0), 0.03),
+    ObjectSpec("toy", (0.60, 0.0), 0.045),
+    ObjectSpec("bin", (0.72, 0.20), 0.0),
+    ObjectSpec("carton", (0.85, -0.1), 0.06),
 )
 TABLE_TOP_Z_M = 0.0
+BIN_HALF_M = 0.08  # inner half width of the bin
+BIN_WALL_M = 0.05  # wall height
+BIN_FLOOR_M = 0.01  # floor thickness
+CARTON_HALF_M = (0.07, 0.12, 0.06)
 TABLE_X_RANGE_M = (0.3, 1.0)
 CAMERA_NAMES: tuple[str, ...] = ("front", "top")
 
@@ -45,16 +52,27 @@ def _add_object_geoms(body: mujoco.MjsBody, name: str) -> None:
     elif name == "cup":  # 6 cm diameter, 10 cm tall, 80 g
         body.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.03, 0.05, 0],
                       mass=0.08, rgba=[0.2, 0.45, 0.85, 1], **common)
-    elif name == "toy":  # a plush bunny: body, head, two ears; soft, damped contacts
+    elif name == "toy":  # a sitting plush bunny, 4 cm thick (a hand's power grasp): soft, damped contacts
         soft = {**common, "solref": [0.02, 1.0], "solimp": [0.8, 0.95, 0.005, 0.5, 2]}
         pink = [0.95, 0.7, 0.8, 1]
-        body.add_geom(name="toy_body", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.035, 0.03, 0.03],
-                      pos=[0, 0, 0], mass=0.03, rgba=pink, **soft)
+        body.add_geom(name="toy_body", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.02, 0.03, 0],
+                      pos=[0, 0, -0.015], mass=0.03, rgba=pink, **soft)  # sits on a flat bottom
         body.add_geom(name="toy_head", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02, 0, 0],
-                      pos=[0.03, 0, 0.03], mass=0.01, rgba=pink, **soft)
-        for i, y in enumerate((-0.01, 0.01)):
-            body.add_geom(name=f"toy_ear{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.006, 0.012, 0],
-                          pos=[0.028, y, 0.062], mass=0.002, rgba=pink, **soft)
+                      pos=[0.004, 0, 0.03], mass=0.01, rgba=pink, **soft)
+        for i, y in enumerate((-0.01, 0.01)):  # the ears are floppy: they show, they do not collide
+            body.add_geom(name=f"toy_ear{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.005, 0.015, 0],
+                          pos=[0.0, y, 0.06], mass=0.002, rgba=pink, contype=0, conaffinity=0)
+    elif name == "carton":  # a light 14 x 24 x 12 cm box: lifted by squeezing it between both hands
+        body.add_geom(name="carton", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(CARTON_HALF_M), mass=0.15,
+                      rgba=[0.8, 0.65, 0.4, 1], **common)
+    elif name == "bin":  # an open box, 16 x 16 cm inside, 5 cm walls, 300 g: the place target
+        wall = {**common, "rgba": [0.55, 0.4, 0.25, 1], "mass": 0.06}
+        body.add_geom(name="bin_floor", type=mujoco.mjtGeom.mjGEOM_BOX,
+                      size=[BIN_HALF_M + 0.005, BIN_HALF_M + 0.005, BIN_FLOOR_M / 2], pos=[0, 0, BIN_FLOOR_M / 2], **wall)
+        for k, (x, y, hx, hy) in enumerate(((BIN_HALF_M, 0, 0.005, BIN_HALF_M), (-BIN_HALF_M, 0, 0.005, BIN_HALF_M),
+                                            (0, BIN_HALF_M, BIN_HALF_M, 0.005), (0, -BIN_HALF_M, BIN_HALF_M, 0.005))):
+            body.add_geom(name=f"bin_wall{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, BIN_WALL_M / 2],
+                          pos=[x, y, BIN_WALL_M / 2], **wall)
     else:  # pragma: no cover
         raise ValueError(name)
 
@@ -93,10 +111,19 @@ def fit_touch_zones(spec: mujoco.MjSpec, margin_m: float = 0.002) -> int:
     return resized
 
 
+#: Sliding friction of the hands' geoms: the Ability hand's fingers and palm are silicone-covered
+#: (MuJoCo uses the larger coefficient of a contact's two geoms; objects and table have 1.0).
+HAND_FRICTION = 2.0
+
+
 def build_scene_spec(touch_margin_m: float = 0.002) -> mujoco.MjSpec:
     """The bimanual robots, table, objects (free joints ``<name>_free``), cameras, touch zones."""
     spec = mujoco.MjSpec.from_string(build_mjcf("bimanual"))
     fit_touch_zones(spec, touch_margin_m)
+    hand_bodies = {n for s in ("left", "right") for n in scene_names(s, ("base", *HAND_LINK_NAMES))}
+    for geom in spec.geoms:
+        if geom.parent.name in hand_bodies:
+            geom.friction = [HAND_FRICTION, *geom.friction[1:]]
     world = spec.worldbody
     for obj in OBJECTS:
         body = world.add_body(name=obj.name, pos=[*obj.xy_m, TABLE_TOP_Z_M + obj.half_height_m])
@@ -130,6 +157,36 @@ def object_poses(seed: int | None, jitter_m: float = 0.03) -> dict[str, tuple[np
         pos = np.array([xy[0], xy[1], TABLE_TOP_Z_M + obj.half_height_m])
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
         out[obj.name] = (pos, quat)
+    return out
+
+
+#: Object name -> (position (3,), quaternion wxyz (4,)).
+Layout = dict[str, tuple[np.ndarray, np.ndarray]]
+#: Where objects a layout does not use wait: on the floor behind the robots, apart.
+PARKED_X_M, PARKED_Z_M = -0.8, FLOOR_Z_M
+
+
+def full_layout(layout: Layout) -> Layout:
+    """``layout`` plus every other object parked off the table; quaternions normalised.
+
+    Raises:
+        ValueError: an unknown name, a non-finite value or a quaternion whose norm is far from 1.
+    """
+    known = {o.name: o for o in OBJECTS}
+    unknown = set(layout) - set(known)
+    if unknown:
+        raise ValueError(f"unknown objects {sorted(unknown)}; the scene has {sorted(known)}")
+    out: Layout = {}
+    for k, obj in enumerate(OBJECTS):
+        if obj.name in layout:
+            pos, quat = (np.asarray(v, dtype=np.float64) for v in layout[obj.name])
+            norm = float(np.linalg.norm(quat))
+            if pos.shape != (3,) or quat.shape != (4,) or not np.all(np.isfinite(pos)) or not 0.9 < norm < 1.1:
+                raise ValueError(f"{obj.name}: a position (3 finite numbers) and a unit quaternion wxyz are needed")
+            out[obj.name] = (pos, quat / norm)
+        else:
+            out[obj.name] = (np.array([PARKED_X_M, 0.3 * k - 0.45, PARKED_Z_M + obj.half_height_m]),
+                             np.array([1.0, 0.0, 0.0, 0.0]))
     return out
 
 

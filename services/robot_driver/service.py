@@ -15,16 +15,19 @@ from bunny.loop import RateLoop
 from bunny.messages import (
     SIDES,
     ArmJointCommand,
+    BodyPose,
     CameraFrame,
     CommandReply,
     EmergencyStopRequest,
     HandJointCommand,
     JointState,
     ResetRequest,
+    SceneState,
     Side,
     TactileFrame,
 )
 from bunny.service import Service, main
+from bunny_services.robot_driver import scene
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.drivers import base as drivers
 from bunny_services.robot_driver.drivers.base import (
@@ -83,7 +86,10 @@ class RobotDriver(Service[RobotDriverConfig]):
             self._pub_arm[side] = self.bus.publisher(keys.applied_arm_command(side), ArmJointCommand, qos=DATA)
             self._pub_hand[side] = self.bus.publisher(keys.applied_hand_command(side), HandJointCommand, qos=DATA)
             self._pub_touch[side] = self.bus.publisher(keys.tactile(side), TactileFrame, qos=DATA)
-        self._seq = {"state": 0, "touch": 0}
+        self._seq = {"state": 0, "touch": 0, "scene": 0}
+        self._pub_scene: Publisher[SceneState] | None = None
+        if hasattr(self.driver, "scene_state") and cfg.sim.scene_hz > 0:
+            self._pub_scene = self.bus.publisher(keys.SIM_SCENE, SceneState, qos=DATA)
         self.bus.serve(keys.rpc(self.name, "reset"), ResetRequest, self._on_reset)
         self.bus.serve(keys.rpc(self.name, "estop"), EmergencyStopRequest, self._on_estop)
 
@@ -94,6 +100,7 @@ class RobotDriver(Service[RobotDriverConfig]):
         self.loops["control"] = loop
         state_every = max(1, round(cfg.control_hz / cfg.state_hz))
         touch_every = max(1, round(cfg.control_hz / cfg.tactile_hz))
+        scene_every = max(1, round(cfg.control_hz / cfg.sim.scene_hz)) if self._pub_scene else 0
         tick, last_s = 0, None
         try:
             while loop.wait(stop):
@@ -112,6 +119,8 @@ class RobotDriver(Service[RobotDriverConfig]):
                     self._publish_applied(applied, time.time_ns())
                 if states is not None:
                     self._publish(states, publish_state, publish_touch)
+                if scene_every and tick % scene_every == 0:
+                    self._publish_scene()
                 tick += 1
         finally:
             self._emergency_stop("service stopping")
@@ -173,6 +182,14 @@ class RobotDriver(Service[RobotDriverConfig]):
         ok = all(states[s].hand_ok for s in self.sides) and not self.safety.estopped
         self.state = "running" if ok else "degraded"
 
+    def _publish_scene(self) -> None:
+        sim_t, names, T = self.driver.scene_state()  # type: ignore[attr-defined]
+        assert self._pub_scene is not None
+        bodies = [BodyPose(name=n, T_world_body=T[i]) for i, n in enumerate(names)]
+        self._pub_scene.put(SceneState(stamp_ns=time.time_ns(), seq=self._seq["scene"], sim_time_s=sim_t,
+                                       bodies=bodies))
+        self._seq["scene"] += 1
+
     # ------------------------------------------------------------------ requests
     def _on_estop(self, req: EmergencyStopRequest) -> CommandReply:
         if req.release:
@@ -199,11 +216,18 @@ class RobotDriver(Service[RobotDriverConfig]):
         if not self.driver.can_reset:
             return CommandReply(ok=False, detail=f"backend {self.config.backend} cannot reset (simulation only)")
         with self._lock:
-            self.driver.reset(req.seed)
+            if req.layout is None:
+                self.driver.reset(req.seed)
+            else:
+                try:
+                    self.driver.reset(req.seed, scene.full_layout({p.name: (p.pos_m, p.quat_wxyz) for p in req.layout}))
+                except ValueError as exc:
+                    return CommandReply(ok=False, detail=str(exc))
             m = measured(self.driver.read_state())
             self.safety.estop(m) if self.safety.estopped else self.safety.start(m)
         self.counters.inc("reset")
-        return CommandReply(ok=True, detail=f"reset, objects from seed {req.seed}")
+        how = f"seed {req.seed}" if req.layout is None else f"a layout of {len(req.layout)} objects"
+        return CommandReply(ok=True, detail=f"reset, objects from {how}")
 
     def _on_frame(self, camera: str, stamp_ns: int, jpeg: bytes, width_px: int, height_px: int) -> None:
         self._camera_pubs[camera].put(CameraFrame(camera=camera, stamp_ns=stamp_ns, seq=self._camera_seq,
@@ -214,6 +238,7 @@ class RobotDriver(Service[RobotDriverConfig]):
     def gauges(self) -> dict[str, float]:
         g = dict(self.driver.gauges())
         g["estopped"] = float(self.safety.estopped)
+        g |= {f"clamped/{k}": float(n) for k, n in self.safety.clamped().items()}
         for side, guards in self.safety.sides.items():
             g[f"{side}/arm/holding"] = float(guards.arm.mode in ("holding", "idle", "estopped"))
         return g

@@ -27,6 +27,7 @@ from .description import (
     HAND_ACTIVE_JOINT_NAMES,
     HAND_JOINT_NAMES,
     HAND_LINK_NAMES,
+    R_HANDBASE_EE,
     SCENE_PREFIX,
     Side,
 )
@@ -52,6 +53,7 @@ __all__ = [
     "HAND_LINK_NAMES",
     "PIP_LINEAR_MULTIPLIER",
     "PIP_LINEAR_OFFSET_RAD",
+    "R_HANDBASE_EE",
     "SCENE_PREFIX",
     "MjcfModel",
     "Side",

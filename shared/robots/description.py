@@ -557,7 +557,8 @@ HAND_MASSES_KG: dict[str, float] = {
     **{f"{f}_L1": 0.012 for f in FINGERS},
     **{f"{f}_L2": 0.008 for f in FINGERS},
 }
-HAND_KP_NM_PER_RAD = 2.0
+# 2 Nm/rad let grasped objects slip out in simulation (robots.md: stiffen the position control)
+HAND_KP_NM_PER_RAD = 4.0
 HAND_ARMATURE_KGM2 = 1e-3
 HAND_DAMPING = 0.05
 HAND_EFFORT_NM = 1.0  # estimate
@@ -708,6 +709,9 @@ def arm_hand(side: Side = "right") -> Robot:
 
 # World frame of the bimanual scene: z up, both arms face +x; left arm at y = +0.4 m.
 BIMANUAL_BASE_POS_M: dict[Side, Vec3] = {"left": (0.0, 0.4, 0.0), "right": (0.0, -0.4, 0.0)}
+#: The ee frame (what arm-control targets, aligned with the operator's wrist frame: x out of the
+#: palm, z towards the fingers) in the hand's ``base`` link frame: the rotation matrix, by rows.
+R_HANDBASE_EE: tuple[Vec3, Vec3, Vec3] = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 SCENE_PREFIX: dict[Side, str] = {"left": "left_", "right": "right_"}
 # Table: top surface at z = 0 (the arm bases' height), from x = 0.3 m to 1.0 m, 1.5 m wide;
 # the arms stand on a pedestal whose top is also at z = 0; the floor is 0.75 m below.

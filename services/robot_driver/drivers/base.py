@@ -87,7 +87,7 @@ class Driver(ABC):
     @abstractmethod
     def disconnect(self) -> None: ...
 
-    def reset(self, seed: int | None) -> None:
+    def reset(self, seed: int | None, layout: Any = None) -> None:
         raise DriverError(f"{type(self).__name__} cannot reset (simulation only)")
 
     def gauges(self) -> dict[str, float]:

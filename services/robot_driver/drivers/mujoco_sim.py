@@ -24,6 +24,7 @@ from bunny.robots import (
     FSR_SITE_NAMES,
     HAND_ACTIVE_JOINT_NAMES,
     HAND_JOINT_NAMES,
+    R_HANDBASE_EE,
     scene_names,
 )
 
@@ -87,6 +88,13 @@ class MujocoSim(Driver):
         self.model = scn.build_scene()
         self.data = mujoco.MjData(self.model)
         self._idx = {s: _SideIndex(self.model, s) for s in ("left", "right")}
+        # scene state: each object's body frame; each side's ee frame = its hand base rotated
+        ee = {f"{s}_ee": f"{scene_names(s, ('base',))[0]}" for s in ("left", "right")}
+        names = [o.name for o in scn.OBJECTS] + list(ee)
+        self._scene_names = tuple(names)
+        self._scene_bodies = np.array([self.model.body(ee.get(n, n)).id for n in names])
+        R = np.array(R_HANDBASE_EE)
+        self._scene_R_body_frame = np.stack([R if n in ee else np.eye(3) for n in names])
         t = self.sim.touch
         self._fsr = {s: FsrModel(FsrParams(t.counts_per_newton, t.bias_counts_max, t.drift_counts_per_sqrt_s,
                                            t.noise_counts, t.seed + i), n=len(FSR_SITE_NAMES))
@@ -158,8 +166,9 @@ class MujocoSim(Driver):
                 d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
                 d.ctrl[i.hand_ctrl] = np.clip(d.qpos[i.hand_qpos][_ACTIVE_IN_FULL], i.hand_range[:, 0], i.hand_range[:, 1])
 
-    def reset(self, seed: int | None) -> None:
-        """Robots to the home pose (hands open), objects placed from ``seed`` (None: nominal)."""
+    def reset(self, seed: int | None, layout: scn.Layout | None = None) -> None:
+        """Robots to the home pose (hands open), objects placed from ``seed`` (None: nominal), or
+        as ``layout`` says (objects it does not name are put away off the table)."""
         m, d = self._md()
         with self.lock:
             mujoco.mj_resetData(m, d)
@@ -168,10 +177,21 @@ class MujocoSim(Driver):
                 d.qpos[i.arm_qpos] = np.clip(home, i.arm_range[:, 0], i.arm_range[:, 1])
                 d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
                 d.ctrl[i.hand_ctrl] = np.clip(0.0, i.hand_range[:, 0], i.hand_range[:, 1])
-            scn.place_objects(m, d, scn.object_poses(seed))
+            scn.place_objects(m, d, scn.object_poses(seed) if layout is None else scn.full_layout(layout))
             mujoco.mj_forward(m, d)
             self._fsr_time_s = 0.0
             self._sim_t0, self._wall_t0 = 0.0, None  # re-anchor real-time pacing
+
+    def scene_state(self) -> tuple[float, tuple[str, ...], np.ndarray]:
+        """(sim time s, names, (n, 4, 4) world poses) of the objects and both arms' ee frames."""
+        _, d = self._md()
+        with self.lock:
+            sim_t = float(d.time)
+            pos, mat = d.xpos[self._scene_bodies].copy(), d.xmat[self._scene_bodies].copy()
+        T = np.tile(np.eye(4), (len(self._scene_bodies), 1, 1))
+        T[:, :3, :3] = mat.reshape(-1, 3, 3) @ self._scene_R_body_frame
+        T[:, :3, 3] = pos
+        return sim_t, self._scene_names, T
 
     def gauges(self) -> dict[str, float]:
         g = {"sim/steps": float(self.steps), "sim/dropped_steps": float(self.dropped_steps),
@@ -206,21 +226,22 @@ class MujocoSim(Driver):
         dt = m.opt.timestep
         while not self._stop.is_set():
             now = time.monotonic()
-            if self._wall_t0 is None:
-                self._wall_t0, self._sim_t0 = now, float(d.time)
-            due = self._sim_t0 + (now - self._wall_t0) - float(d.time)  # seconds behind the clock
-            n = int(due / dt)
-            if n > self.sim.max_catchup_steps:  # stalled (debugger, overloaded machine): drop time
-                self.dropped_steps += n - self.sim.max_catchup_steps
-                self._sim_t0 -= (n - self.sim.max_catchup_steps) * dt
-                n = self.sim.max_catchup_steps
+            with self.lock:  # reset() re-anchors under the lock: read the anchor once per round
+                if self._wall_t0 is None:
+                    self._wall_t0, self._sim_t0 = now, float(d.time)
+                n = int((self._sim_t0 + (now - self._wall_t0) - float(d.time)) / dt)  # steps behind the clock
+                if n > self.sim.max_catchup_steps:  # stalled (debugger, overloaded machine): drop time
+                    self.dropped_steps += n - self.sim.max_catchup_steps
+                    self._sim_t0 -= (n - self.sim.max_catchup_steps) * dt
+                    n = self.sim.max_catchup_steps
+                wall_t0, sim_t0 = self._wall_t0, self._sim_t0
             if n > 0:
                 with self.lock:
                     for _ in range(n):
                         mujoco.mj_step(m, d)
                 self.steps += n
             # sleep to the next step's due time
-            ahead = float(d.time) + dt - (self._sim_t0 + (time.monotonic() - self._wall_t0))
+            ahead = float(d.time) + dt - (sim_t0 + (time.monotonic() - wall_t0))
             if ahead > 0:
                 self._stop.wait(ahead)
 

@@ -1,0 +1,370 @@
+"""``bunny eval``: the task suite through the whole pipeline, ours against the public code's approach.
+
+For each system the services run as separate processes through a Zenoh router (as ``bunny up``
+starts them): robot-driver (MuJoCo), arm-control, hand-retarget, pose-bridge and the recorder.
+The scripted operator (:mod:`.operator`) lives in this process behind a simulated Vision Pro
+(the real gRPC stream that pose-bridge connects to) and watches the scene through the
+robot-driver's ground truth (``bunny/sim/scene``). Per trial: reset the simulation with the
+task's layout for that seed, re-initialise arm-control, record an episode, let the operator play
+the task, check success, and measure.
+
+Metrics per trial: success, time to success, episode length and ΔQpos (as ``bunny report``
+computes them from the recorded episode), and safety events: arm commands the robot-driver
+clamped (outside the joint range, or faster than its speed caps), arm-control holds and safety
+back-offs, and the minimum collision-sphere distance over the trial (self, arm-arm and table; the
+same fine sphere model for both systems).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bunny import keys
+from bunny.bus import Bus, BusConfig, Received
+from bunny.messages import (
+    SIDES,
+    ArmInitRequest,
+    CommandReply,
+    EpisodeRequest,
+    EpisodeStatus,
+    JointState,
+    ObjectPlacement,
+    ResetRequest,
+    SceneState,
+    ServiceStats,
+    Side,
+)
+from bunny.testing import free_tcp_port
+from bunny_services.pose_bridge.config import SimulatorConfig
+from bunny_services.pose_bridge.scripts import Script
+from bunny_services.pose_bridge.simulator import ScriptedSource, Simulator
+from bunny_services.recorder.report import episode_row
+from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor
+
+from .operator import ScriptedOperator, World
+from .suite import SUCCESS_HOLD_S, TASKS, Task
+
+#: ``--set`` overrides per system. The baseline is the public code's approach: one damped
+#: least-squares IK step per frame with no collision or singularity terms and no safety filter,
+#: and all ten hand joints optimised independently (the four-bar coupling ignored).
+SYSTEMS: dict[str, dict[str, tuple[str, ...]]] = {
+    "ours": {"arm-control": (), "hand-retarget": ()},
+    "baseline": {"arm-control": ("solver.kind=dls", "terms.collision=false", "terms.environment=false",
+                                 "terms.singularity=false"),
+                 "hand-retarget": ("variant=free",)},
+}
+SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "recorder", "pose-bridge")
+ENGAGE_WAIT_S = 2.2  # arm-control engages after the hands held still 1 s
+
+
+@dataclass
+class TrialResult:
+    task: str
+    system: str
+    seed: int
+    success: bool
+    time_s: float | None
+    duration_s: float
+    ep_len: int
+    delta_qpos_rad: float
+    clamped: int
+    holds: int
+    backoffs: int
+    min_sphere_m: float
+    steps: list[tuple[str, float]] = field(default_factory=list)
+    recording: str = ""
+
+
+class _Trace:
+    """What one trial saw on the bus (Zenoh threads write; the trial reads under the lock)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.reset()
+        self.stats: dict[str, ServiceStats] = {}
+
+    def reset(self) -> None:
+        with self.lock:
+            self.q: dict[Side, list[np.ndarray]] = {s: [] for s in SIDES}
+
+    def on_state(self, r: Received[JointState]) -> None:
+        with self.lock:
+            self.q[r.msg.side].append(r.msg.arm_q_rad)
+
+    def on_stats(self, r: Received[ServiceStats]) -> None:
+        with self.lock:
+            self.stats[r.msg.service] = r.msg
+
+    def services(self) -> set[str]:
+        """Services that published stats (they do once started: solvers built, queryables up)."""
+        with self.lock:
+            return set(self.stats)
+
+    def counter(self, service: str, names: tuple[str, ...]) -> int:
+        with self.lock:
+            st = self.stats.get(service)
+            return 0 if st is None else sum(st.counters.get(n, 0) for n in names)
+
+    def clamps(self) -> int:
+        """Arm commands the robot-driver clamped so far (outside the range or too fast)."""
+        with self.lock:
+            st = self.stats.get("robot-driver")
+            return 0 if st is None else int(sum(v for k, v in st.gauges.items()
+                                                 if k.startswith("clamped/") and "/arm/" in k))
+
+
+class _SphereCheck:
+    """Minimum collision-sphere distance of both arms (arm-control's fine model and its checks)."""
+
+    def __init__(self) -> None:
+        from bunny_services.arm_control.config import ArmControlConfig
+        from bunny_services.arm_control.controller import ArmController
+
+        cfg = ArmControlConfig.model_validate({"solver": {"kind": "dls"}})
+        self.arms = {s: ArmController(s, cfg) for s in SIDES}
+
+    def min_m(self, q: dict[Side, list[np.ndarray]], every: int = 4) -> float:
+        n = min(len(q["left"]), len(q["right"]))
+        best = math.inf
+        for k in range(0, n, every):
+            for s, o in (("left", "right"), ("right", "left")):
+                fine, _ = self.arms[s].other_spheres(q[o][k])
+                c, _ = self.arms[s].checks(q[s][k], fine)
+                best = min(best, c.min_sphere_m)
+        return best
+
+
+class Pipeline:
+    """The services of one system as processes, the operator behind a simulated Vision Pro."""
+
+    def __init__(self, system: str, out_dir: Path, *, codegen: bool, say: Any) -> None:
+        self.system, self.out_dir, self.say = system, out_dir, say
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.operator = ScriptedOperator()
+        live = Script("operator", "the scripted task operator", math.inf, self.operator.at)
+        sim_cfg = SimulatorConfig(port=free_tcp_port())
+        self.vision_pro = Simulator(sim_cfg, source=lambda: ScriptedSource(
+            live, new_pose_hz=sim_cfg.new_pose_hz, tremor_mm=sim_cfg.tremor_mm, hand_scale=1.0, loop=False))
+        sets = SYSTEMS[system]
+
+        def svc(name: str, *extra: str) -> ProcessSpec:  # services log warnings and errors only
+            join = ("--listen", self.endpoint) if name == "router" else ("--connect", self.endpoint)
+            return ProcessSpec.bunny(name, *join, *[a for kv in ("log_level=warning", *extra) for a in ("--set", kv)])
+
+        self.supervisor = Supervisor([
+            svc("router"),
+            svc("robot-driver", "sim.viewer=false"),
+            svc("arm-control", f"solver.codegen={str(codegen).lower()}", *sets["arm-control"]),
+            svc("hand-retarget", *sets["hand-retarget"]),
+            svc("recorder", f"output_dir={out_dir}"),
+            svc("pose-bridge", f"port={sim_cfg.port}"),
+        ], RestartPolicy(initial_s=0.5, max_s=2.0))
+        self.trace = _Trace()
+        self._world: World | None = None
+        self._world_lock = threading.Lock()
+
+    def __enter__(self) -> Pipeline:
+        self.vision_pro.start()
+        self.supervisor.start()
+        try:
+            self.bus = Bus.open(BusConfig(connect=[self.endpoint], open_timeout_s=30), "eval")
+            alive: set[str] = set()
+            self.bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
+            self.bus.subscribe(keys.SIM_SCENE, SceneState, self._on_scene)
+            self.bus.subscribe(keys.ALL_STATS, ServiceStats, self.trace.on_stats)
+            for side in SIDES:
+                self.bus.subscribe(keys.joint_state(side), JointState, self.trace.on_state)
+            deadline = time.monotonic() + 300  # a first run compiles arm-control's solvers
+            wanted = set(SERVICES) - {"router"}
+            while not wanted <= alive or not wanted <= self.trace.services() or self.world() is None:
+                if time.monotonic() > deadline:
+                    missing = (wanted - alive) | (wanted - self.trace.services())
+                    raise RuntimeError(f"services not up after 300 s: missing {sorted(missing)}")
+                self.supervisor.poll()
+                time.sleep(0.1)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        bus = getattr(self, "bus", None)
+        if bus is not None:
+            bus.close()
+        self.supervisor.stop()
+        self.vision_pro.stop()
+
+    def _on_scene(self, r: Received[SceneState]) -> None:
+        w = World(r.msg.sim_time_s, {b.name: b.T_world_body for b in r.msg.bodies})
+        with self._world_lock:
+            self._world = w
+        self.operator.observe(w)
+
+    def world(self) -> World | None:
+        with self._world_lock:
+            return self._world
+
+    def _request(self, key: str, req: Any, reply: type = CommandReply, timeout_s: float = 10.0) -> Any:
+        out = self.bus.request(key, req, reply, timeout_s=timeout_s)
+        if isinstance(out, CommandReply) and not out.ok:
+            raise RuntimeError(f"{key}: {out.detail}")
+        return out
+
+    def trial(self, task: Task, seed: int) -> TrialResult:
+        op = self.operator
+        op.rest()
+        layout = task.layout_for(seed)
+        placements = [ObjectPlacement(name=n, pos_m=p, quat_wxyz=q) for n, (p, q) in layout.items()]
+        self._request(keys.rpc("robot-driver", "reset"), ResetRequest(seed=seed, layout=placements))
+        self._request(keys.rpc("arm-control", "init"), ArmInitRequest(mode=task.init_mode))  # type: ignore[arg-type]
+        time.sleep(ENGAGE_WAIT_S)
+        start = self.world()
+        assert start is not None
+        self._request(keys.rpc("recorder", "episode"),
+                      EpisodeRequest(action="start", task=task.name, operator=f"scripted ({self.system})",
+                                     notes=f"seed {seed}", init_mode=task.init_mode),  # type: ignore[arg-type]
+                      EpisodeStatus)
+        holds0 = self.trace.counter("arm-control", ("left/hold", "right/hold"))
+        clamps0 = self.trace.clamps()
+        backoffs0 = self.trace.counter("arm-control", ("left/safety_backoff", "right/safety_backoff"))
+        self.trace.reset()
+        t0 = time.monotonic()
+        op.play(task.steps())
+        since: float | None = None
+        success_t: float | None = None
+        while time.monotonic() - t0 < task.time_limit_s:
+            time.sleep(0.02)
+            now = time.monotonic()
+            w = self.world()
+            ok = w is not None and task.success(w, start)
+            if ok and since is None:
+                since = now
+            elif not ok:
+                since = None
+            if since is not None and now - since >= SUCCESS_HOLD_S and (success_t is None or task.at_end):
+                success_t = since - t0
+            if op.finished.is_set() and (since is None or now - since >= SUCCESS_HOLD_S):
+                break
+        # judged at the end: it must still hold when the operator is done
+        success = success_t is not None and (not task.at_end or since is not None)
+        if not success:
+            success_t = None
+        status = self._request(keys.rpc("recorder", "episode"), EpisodeRequest(action="stop", success=success),
+                               EpisodeStatus)
+        time.sleep(1.1)  # one more stats period: counters up to the end of the trial
+        with self.trace.lock:
+            q = {s: list(v) for s, v in self.trace.q.items()}
+        row = episode_row(Path(status.path))
+        return TrialResult(
+            task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len, row.delta_qpos_rad,
+            self.trace.clamps() - clamps0,
+            self.trace.counter("arm-control", ("left/hold", "right/hold")) - holds0,
+            self.trace.counter("arm-control", ("left/safety_backoff", "right/safety_backoff")) - backoffs0,
+            _SPHERES().min_m(q), list(op.step_log), status.path)
+
+
+_SPHERE_CHECK: _SphereCheck | None = None
+
+
+def _SPHERES() -> _SphereCheck:  # one per process, built on first use (~1 s)
+    global _SPHERE_CHECK
+    if _SPHERE_CHECK is None:
+        _SPHERE_CHECK = _SphereCheck()
+    return _SPHERE_CHECK
+
+
+# ---------------------------------------------------------------------------- the suite
+def run(tasks: list[str], trials: int, seed: int, systems: list[str], out_dir: Path, *,
+        codegen: bool = True, quiet: bool = False) -> list[TrialResult]:
+    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    results: list[TrialResult] = []
+    for system in systems:
+        say(f"[{system}] starting the pipeline ...")
+        with Pipeline(system, out_dir / system, codegen=codegen, say=say) as pipe:
+            for name in tasks:
+                for k in range(trials):
+                    r = pipe.trial(TASKS[name], seed + k)
+                    results.append(r)
+                    say(f"[{system}] {name} seed {r.seed}: {'success' if r.success else 'FAIL'}"
+                        f"{f' in {r.time_s:.1f} s' if r.time_s is not None else ''}; ΔQpos {r.delta_qpos_rad * 1e3:.1f} mrad,"
+                        f" clamped {r.clamped}, holds {r.holds}, min sphere {r.min_sphere_m * 1e3:.0f} mm"
+                        f" (last step: {r.steps[-1][0] if r.steps else '-'})")
+    return results
+
+
+def table(results: list[TrialResult]) -> list[dict[str, Any]]:
+    rows = []
+    groups: dict[tuple[str, str], list[TrialResult]] = defaultdict(list)
+    for r in results:
+        groups[(r.system, r.task)].append(r)
+    for (system, task), rs in groups.items():
+        times = [r.time_s for r in rs if r.time_s is not None]
+        rows.append({
+            "system": system, "task": task, "success": sum(r.success for r in rs), "trials": len(rs),
+            "time_s": float(np.mean(times)) if times else None,
+            "ep_len": float(np.mean([r.ep_len for r in rs])),
+            "delta_qpos_mrad": float(np.mean([r.delta_qpos_rad for r in rs]) * 1e3),
+            "clamped": int(sum(r.clamped for r in rs)), "holds": int(sum(r.holds for r in rs)),
+            "backoffs": int(sum(r.backoffs for r in rs)),
+            "min_sphere_mm": float(min(r.min_sphere_m for r in rs) * 1e3),
+            "seeds": [r.seed for r in rs],
+        })
+    return rows
+
+
+def render(rows: list[dict[str, Any]]) -> str:
+    out = []
+    for system in dict.fromkeys(r["system"] for r in rows):
+        out.append(f"\n{system}")
+        out.append(f"  {'task':<12} {'success':>8} {'time s':>7} {'EpLen':>6} {'ΔQpos mrad':>11} "
+                   f"{'clamped':>8} {'holds':>6} {'backoffs':>9} {'min sphere mm':>14}")
+        for r in (r for r in rows if r["system"] == system):
+            t = "-" if r["time_s"] is None else f"{r['time_s']:.1f}"
+            out.append(f"  {r['task']:<12} {r['success']:>4}/{r['trials']:<3} {t:>7} {r['ep_len']:>6.0f} "
+                       f"{r['delta_qpos_mrad']:>11.2f} {r['clamped']:>8} {r['holds']:>6} {r['backoffs']:>9} "
+                       f"{r['min_sphere_mm']:>14.1f}")
+        seeds = sorted({s for r in rows if r["system"] == system for s in r["seeds"]})
+        out.append(f"  seeds: {seeds}")
+    return "\n".join(out)
+
+
+def cli(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bunny eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    ap.add_argument("--trials", type=int, default=10, help="trials per task (seeds seed .. seed+trials-1)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
+    ap.add_argument("--out", type=Path, default=None, help="keep the recorded episodes here (default: a temp dir)")
+    ap.add_argument("--no-codegen", action="store_true", help="arm-control without compiled solvers (no C build)")
+    ap.add_argument("--json", action="store_true", help="print the results as JSON")
+    args = ap.parse_args(argv)
+    out_dir = args.out or Path(tempfile.mkdtemp(prefix="bunny-eval-"))
+    try:
+        results = run(args.tasks, args.trials, args.seed, args.systems, out_dir, codegen=not args.no_codegen,
+                      quiet=args.json)
+    finally:
+        if args.out is None:
+            shutil.rmtree(out_dir, ignore_errors=True)
+    rows = table(results)
+    if args.json:
+        print(json.dumps({"tasks": rows, "trials": [asdict(r) for r in results]}, indent=2))
+    else:
+        print(render(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

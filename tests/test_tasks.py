@@ -1,0 +1,115 @@
+"""The simulated task suite: reproducible layouts, a watching operator, success checks, ``bunny eval``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from bunny.frames import world_wrist_from_avp_anchor
+from bunny.messages import SIDES
+from bunny_services.pose_bridge.scripts import PALM_DOWN
+from bunny_services.robot_driver.scene import BIN_HALF_M, OBJECTS, full_layout
+from bunny_services.tasks.operator import REST, ScriptedOperator, World
+from bunny_services.tasks.suite import TASKS, TOY_GRASP_M
+
+HOME_EE = {"left": np.array([0.30, 0.40, 0.50]), "right": np.array([0.30, -0.40, 0.50])}
+
+
+def _pose(p: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.eye(3) if R is None else R
+    T[:3, 3] = p
+    return T
+
+
+def _world(t: float, ee: dict[str, np.ndarray], layout: dict) -> World:
+    bodies = {n: _pose(p) for n, (p, _q) in layout.items()}
+    bodies |= {f"{s}_ee": ee[s] for s in SIDES}
+    return World(t, bodies)
+
+
+def test_layouts_are_reproducible_by_seed_on_the_table_and_apart() -> None:
+    for task in TASKS.values():
+        a, b, c = task.layout_for(3), task.layout_for(3), task.layout_for(4)
+        assert all(np.array_equal(a[n][0], b[n][0]) for n in a)  # same seed, same scene
+        assert any(not np.allclose(a[n][0], c[n][0]) for n in a)  # another seed moves something
+        full_layout(a)  # names the scene knows, unit quaternions
+        for n, (p, q) in a.items():
+            assert 0.3 < p[0] < 1.0 and abs(p[1]) < 0.5 and p[2] >= 0, (task.name, n, p)
+            assert abs(np.linalg.norm(q) - 1) < 1e-9
+        pts = [p[:2] for p, _ in a.values()]
+        assert all(np.linalg.norm(x - y) > 0.12 for i, x in enumerate(pts) for y in pts[i + 1:])
+
+
+def test_objects_a_layout_does_not_name_are_parked_off_the_table() -> None:
+    layout = full_layout(TASKS["lift-box"].layout_for(0))
+    assert set(layout) == {o.name for o in OBJECTS}
+    for name, (p, _q) in layout.items():
+        assert (p[2] < -0.5) == (name != "carton"), name
+
+
+def test_the_operator_moves_a_robot_that_follows_it_through_every_step_to_each_goal() -> None:
+    """A robot that maps the operator's wrist motion one to one (what arm-control does once
+    engaged) ends each step within tolerance of the step's goal, and the script finishes."""
+    task = TASKS["pick-place"]
+    layout = task.layout_for(0)
+    op = ScriptedOperator(tremor_mm=0.0)
+    ee = {s: _pose(HOME_EE[s]) for s in SIDES}
+    op.observe(_world(0.0, ee, layout))
+    op.at(0.0, 0.0)
+    op.play(task.steps())
+    t, errors = 0.0, []
+    while not op.finished.is_set() and t < 60:
+        t += 1 / 90
+        scene = op.at(t, 0.0)
+        for s in SIDES:  # the robot ee follows the wrist's motion since the engage pose
+            T_w = world_wrist_from_avp_anchor(scene.hand(s).T_avp_wrist, s)
+            p = HOME_EE[s] + (T_w[:3, 3] - REST[s])
+            ee[s] = _pose(p, T_w[:3, :3] @ PALM_DOWN.T)
+        op.observe(_world(t, ee, layout))
+        if op.step_name == "grasp":
+            errors.append(np.linalg.norm(ee["right"][:3, 3] - (layout["toy"][0] + TOY_GRASP_M)))
+    assert op.finished.is_set(), op.step_name
+    assert [n for n, _ in op.step_log] == [s.name for s in task.steps()]
+    assert errors and min(errors) < 0.01  # it got the hand to the grasp pose (sway and tremor aside)
+
+
+def test_toy_in_bin_needs_the_toy_inside_resting_and_let_go() -> None:
+    task = TASKS["pick-place"]
+    layout = task.layout_for(0)
+    bin_p = layout["bin"][0]
+    far_ee = {s: _pose(HOME_EE[s]) for s in SIDES}
+    inside = {**layout, "toy": (bin_p + np.array([0.0, 0.0, 0.055]), layout["toy"][1])}
+    start = _world(0.0, far_ee, layout)
+    assert task.success(_world(1.0, far_ee, inside), start)
+    outside = {**layout, "toy": (bin_p + np.array([BIN_HALF_M + 0.05, 0.0, 0.045]), layout["toy"][1])}
+    assert not task.success(_world(1.0, far_ee, outside), start)
+    held_ee = {**far_ee, "right": _pose(inside["toy"][0] + TOY_GRASP_M)}
+    assert not task.success(_world(1.0, held_ee, inside), start)  # still in the hand
+    assert not task.success(start, start)
+
+
+def test_bunny_eval_runs_one_trial_through_the_pipeline_and_records_it(tmp_path: Path) -> None:
+    """The fast subset of the suite: one trial of one task, every service a process."""
+    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "eval", "--tasks", "lift-box", "--trials", "1",
+                          "--systems", "ours", "--no-codegen", "--json", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout)
+    (trial,) = result["trials"]
+    assert trial["task"] == "lift-box" and trial["seed"] == 0
+    assert [s for s, _t in trial["steps"]] == [s.name for s in TASKS["lift-box"].steps()]  # played to the end
+    assert trial["ep_len"] > 0 and trial["duration_s"] > 5
+    assert np.isfinite(trial["min_sphere_m"]) and trial["min_sphere_m"] > 0
+    (row,) = result["tasks"]
+    assert row["success"] == int(trial["success"]) and row["seeds"] == [0]
+    with open(trial["recording"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    topics = {c.topic for c in summary.channels.values()}
+    assert {"/bunny/sim/scene", "/bunny/vision/hands", "/bunny/robot/left/applied/arm"} <= topics
