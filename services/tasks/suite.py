@@ -154,10 +154,12 @@ def _lift_steps() -> list[Step]:
                           for s, sign in (("left", 1.0), ("right", -1.0))}
 
     return [
-        Step("reach", squeeze(0.06, 0.01), move_s=3.0, tol_m=0.02),
-        Step("squeeze", squeeze(-0.015, 0.01), move_s=1.5, tol_m=None, hold_s=0.5),
-        Step("lift", both(0.0, 0.12), move_s=2.0, tol_m=None, hold_s=1.5, relative=True),
-        Step("put down", both(0.0, -0.115), move_s=2.0, tol_m=None, hold_s=0.3, relative=True),
+        # (the palms' lower edge keeps the ee ~8 cm above the table: a lower goal is unreachable,
+        # and the operator would learn a wrong correction from it)
+        Step("reach", squeeze(0.06, 0.035), move_s=3.0, tol_m=0.015),
+        Step("squeeze", squeeze(-0.015, 0.035), move_s=1.5, tol_m=None, hold_s=0.5),
+        Step("lift", both(0.0, 0.14), move_s=2.0, tol_m=None, hold_s=1.5, relative=True),
+        Step("put down", both(0.0, -0.135), move_s=2.0, tol_m=None, hold_s=0.3, relative=True),
         Step("release", both(0.075, 0.0), move_s=1.0, tol_m=None, hold_s=0.3, relative=True),
     ]
 
