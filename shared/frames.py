@@ -71,3 +71,25 @@ def operator_keypoints(T_anchor_joints: np.ndarray, side: Side) -> np.ndarray:
 def mano21(points: np.ndarray) -> np.ndarray:
     """The 21-point MediaPipe/MANO subset (21, ...) of a 25- or 27-joint visionOS skeleton."""
     return points[list(MANO21_FROM_AVP27)]
+
+
+# ---------------------------------------------------------------------------- rotations
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad, 0..π) of the rotation matrix ``R``."""
+    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+
+
+def slerp(Ra: np.ndarray, Rb: np.ndarray, alpha: float) -> np.ndarray:
+    """Ra -> Rb by the fraction ``alpha`` of their relative rotation (axis-angle, Rodrigues)."""
+    R = Ra.T @ Rb
+    angle = rotation_angle(R)
+    if angle < 1e-9:
+        return Rb.copy() if alpha >= 1 else Ra.copy()
+    if np.pi - angle < 1e-6:  # axis from the symmetric part at π
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
+        axis /= np.linalg.norm(axis)
+    else:
+        axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
+    a = alpha * angle
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return Ra @ (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K)

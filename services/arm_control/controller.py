@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bunny.frames import rotation_angle
 from bunny.robots import Side
 
 from .config import ArmControlConfig, SolverConfig, Terms
@@ -129,10 +130,6 @@ class ArmStep:
     rot_err_rad: float
     rejected_solution: bool = False
     notes: tuple[str, ...] = field(default_factory=tuple)
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
 
 
 def _box_sdf_np(c: np.ndarray, center: tuple, half: tuple) -> np.ndarray:

@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 
+from bunny.frames import rotation_angle, slerp
 from bunny.messages import SIDES, Side
 
 from .config import InitMode, Teleop
@@ -47,26 +48,6 @@ def yaw_frame(R_world_wrist: list[np.ndarray]) -> np.ndarray:
     yaw = float(np.arctan2(h[1], h[0])) if np.linalg.norm(h) > 1e-6 else 0.0
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _slerp(Ra: np.ndarray, Rb: np.ndarray, alpha: float) -> np.ndarray:
-    """Ra -> Rb by the fraction alpha of the relative rotation (axis-angle)."""
-    R = Ra.T @ Rb
-    angle = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-    if angle < 1e-9:
-        return Rb.copy() if alpha >= 1 else Ra.copy()
-    if np.pi - angle < 1e-6:  # axis from the symmetric part at π
-        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
-        axis /= np.linalg.norm(axis)
-    else:
-        axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
-    a = alpha * angle
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return Ra @ (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K)
-
-
-def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
 
 
 class WristFilter:
@@ -89,12 +70,12 @@ class WristFilter:
             return self.T, "first"
         c = self.cfg
         moved = np.linalg.norm(T_raw[:3, 3] - self._last_raw[:3, 3])
-        turned = _angle(T_raw[:3, :3], self._last_raw[:3, :3])
+        turned = rotation_angle(self._last_raw[:3, :3].T @ T_raw[:3, :3])
         if moved > c.jump_m or turned > c.jump_rad:
             # a jump: hold; if the wrist stays at the new place, accept it there (re-anchored)
             ref = self._jump_ref
             if ref is not None and np.linalg.norm(T_raw[:3, 3] - ref[:3, 3]) <= c.jump_m \
-                    and _angle(T_raw[:3, :3], ref[:3, :3]) <= c.jump_rad:
+                    and rotation_angle(ref[:3, :3].T @ T_raw[:3, :3]) <= c.jump_rad:
                 self._jump_count += 1
             else:
                 self._jump_count = 1
@@ -108,7 +89,7 @@ class WristFilter:
         self._last_raw = T_raw.copy()
         T = np.eye(4)
         T[:3, 3] = self.T[:3, 3] + c.filter_pos_alpha * (T_raw[:3, 3] - self.T[:3, 3])
-        T[:3, :3] = _slerp(self.T[:3, :3], T_raw[:3, :3], c.filter_rot_alpha)
+        T[:3, :3] = slerp(self.T[:3, :3], T_raw[:3, :3], c.filter_rot_alpha)
         self.T = T
         return T, "ok"
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bunny.frames import slerp
 from bunny.human_hand import THUMB, open_hand
 from bunny.messages import SIDES, Side
 from bunny_services.pose_bridge.scripts import (
@@ -115,22 +116,6 @@ class _SideState:
 def _smooth(x: float) -> float:
     x = min(max(x, 0.0), 1.0)
     return x * x * (3.0 - 2.0 * x)
-
-
-def _slerp(Ra: np.ndarray, Rb: np.ndarray, a: float) -> np.ndarray:
-    """Ra -> Rb by the fraction ``a`` of their relative rotation (Rodrigues)."""
-    R = Ra.T @ Rb
-    angle = math.acos(min(max((np.trace(R) - 1.0) / 2.0, -1.0), 1.0))
-    if angle < 1e-9:
-        return Rb.copy()
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if np.linalg.norm(w) < 1e-6:  # ~180°: axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-    else:
-        axis = w / np.linalg.norm(w)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    b = a * angle
-    return Ra @ (np.eye(3) + math.sin(b) * K + (1 - math.cos(b)) * K @ K)
 
 
 class ScriptedOperator:
@@ -228,7 +213,7 @@ class ScriptedOperator:
     def _interp(self, s: Side, t_s: float) -> Goal:
         side = self._sides[s]
         a = self._alpha(t_s)
-        return Goal(side.start.p_m + a * (side.goal.p_m - side.start.p_m), _slerp(side.start.R, side.goal.R, a),
+        return Goal(side.start.p_m + a * (side.goal.p_m - side.start.p_m), slerp(side.start.R, side.goal.R, a),
                     side.start.fingers + a * (side.goal.fingers - side.start.fingers))
 
     def _tick(self, t_s: float, dt: float) -> None:
