@@ -27,7 +27,6 @@ from bunny.messages import (
     TactileFrame,
 )
 from bunny.service import Service, main
-from bunny_services.robot_driver import scene
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.drivers import base as drivers
 from bunny_services.robot_driver.drivers.base import (
@@ -216,13 +215,11 @@ class RobotDriver(Service[RobotDriverConfig]):
         if not self.driver.can_reset:
             return CommandReply(ok=False, detail=f"backend {self.config.backend} cannot reset (simulation only)")
         with self._lock:
-            if req.layout is None:
-                self.driver.reset(req.seed)
-            else:
-                try:
-                    self.driver.reset(req.seed, scene.full_layout({p.name: (p.pos_m, p.quat_wxyz) for p in req.layout}))
-                except ValueError as exc:
-                    return CommandReply(ok=False, detail=str(exc))
+            layout = None if req.layout is None else {p.name: (p.pos_m, p.quat_wxyz) for p in req.layout}
+            try:
+                self.driver.reset(req.seed, layout)
+            except ValueError as exc:  # an invalid layout: nothing was reset
+                return CommandReply(ok=False, detail=str(exc))
             m = measured(self.driver.read_state())
             self.safety.estop(m) if self.safety.estopped else self.safety.start(m)
         self.counters.inc("reset")

@@ -168,8 +168,13 @@ class MujocoSim(Driver):
 
     def reset(self, seed: int | None, layout: scn.Layout | None = None) -> None:
         """Robots to the home pose (hands open), objects placed from ``seed`` (None: nominal), or
-        as ``layout`` says (objects it does not name are put away off the table)."""
+        as ``layout`` says (objects it does not name are put away off the table).
+
+        Raises:
+            ValueError: an invalid layout (checked before anything changes).
+        """
         m, d = self._md()
+        poses = scn.object_poses(seed) if layout is None else scn.full_layout(layout)
         with self.lock:
             mujoco.mj_resetData(m, d)
             home = np.array(self.sim.home_q_rad)
@@ -177,7 +182,7 @@ class MujocoSim(Driver):
                 d.qpos[i.arm_qpos] = np.clip(home, i.arm_range[:, 0], i.arm_range[:, 1])
                 d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
                 d.ctrl[i.hand_ctrl] = np.clip(0.0, i.hand_range[:, 0], i.hand_range[:, 1])
-            scn.place_objects(m, d, scn.object_poses(seed) if layout is None else scn.full_layout(layout))
+            scn.place_objects(m, d, poses)
             mujoco.mj_forward(m, d)
             self._fsr_time_s = 0.0
             self._sim_t0, self._wall_t0 = 0.0, None  # re-anchor real-time pacing
