@@ -39,7 +39,7 @@ from bunny.messages import (
     ServiceStats,
 )
 from bunny.testing import free_tcp_port
-from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor
+from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, stack
 
 SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
             "recorder", "visionpro-sim")
@@ -137,20 +137,16 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     tmp = Path(tempfile.mkdtemp(prefix="bunny-demo-"))
     boards, board_sets = _glove_boards(tmp)
 
-    def svc(name: str, *extra: str) -> ProcessSpec:
-        join = ("--listen", endpoint) if name == "router" else ("--connect", endpoint)
-        return ProcessSpec.bunny(name, *join, *[a for kv in extra for a in ("--set", kv)])
-
+    services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True, sets={
+        "robot-driver": list(robot_sets),
+        "arm-control": ["solver.codegen=false"],  # no 50 s C build on a fresh install
+        "haptics-driver": [*board_sets, f"calibration.directory={tmp / 'calibration'}", "calibration.duration_s=2.0"],
+        "recorder": [f"output_dir={out_dir}"],
+        "pose-bridge": [f"port={avp_port}"],
+    })
+    haptics = next(i for i, s in enumerate(services) if s.name == "haptics-driver")
     specs = [
-        svc("router"),
-        svc("robot-driver", *robot_sets),
-        svc("arm-control", "solver.codegen=false"),  # no 50 s C build on a fresh install
-        svc("hand-retarget"),
-        *boards,
-        svc("haptics-driver", *board_sets, f"calibration.directory={tmp / 'calibration'}",
-            "calibration.duration_s=2.0"),
-        svc("recorder", f"output_dir={out_dir}"),
-        svc("pose-bridge", f"port={avp_port}"),
+        *services[:haptics], *boards, *services[haptics:],  # the gloves' serial links exist before the driver opens them
         ProcessSpec("visionpro-sim", (sys.executable, "-m", "bunny_services.cli", "visionpro-sim",
                                       "--port", str(avp_port), "--script", script, "--loop")),
     ]

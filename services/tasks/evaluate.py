@@ -18,6 +18,7 @@ same fine sphere model for both systems).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import shutil
@@ -52,7 +53,7 @@ from bunny_services.pose_bridge.config import SimulatorConfig
 from bunny_services.pose_bridge.scripts import Script
 from bunny_services.pose_bridge.simulator import ScriptedSource, Simulator
 from bunny_services.recorder.report import episode_row
-from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor
+from bunny_services.up import RestartPolicy, Supervisor, stack
 
 from .operator import ScriptedOperator, World
 from .suite import SUCCESS_HOLD_S, TASKS, Task
@@ -113,17 +114,16 @@ class _Trace:
         with self.lock:
             return set(self.stats)
 
-    def counter(self, service: str, names: tuple[str, ...]) -> int:
+    def safety_counts(self) -> np.ndarray:
+        """Totals so far of (arm commands the robot-driver clamped (outside the range or too
+        fast), arm-control holds, arm-control safety back-offs): subtract two to get a trial's."""
         with self.lock:
-            st = self.stats.get(service)
-            return 0 if st is None else sum(st.counters.get(n, 0) for n in names)
-
-    def clamps(self) -> int:
-        """Arm commands the robot-driver clamped so far (outside the range or too fast)."""
-        with self.lock:
-            st = self.stats.get("robot-driver")
-            return 0 if st is None else int(sum(v for k, v in st.gauges.items()
-                                                 if k.startswith("clamped/") and "/arm/" in k))
+            driver, arm = self.stats.get("robot-driver"), self.stats.get("arm-control")
+            clamped = 0 if driver is None else sum(v for k, v in driver.gauges.items()
+                                                   if k.startswith("clamped/") and "/arm/" in k)
+            holds, backoffs = (0, 0) if arm is None else (
+                sum(arm.counters.get(f"{s}/{n}", 0) for s in SIDES) for n in ("hold", "safety_backoff"))
+            return np.array([clamped, holds, backoffs], dtype=np.int64)
 
 
 class _SphereCheck:
@@ -150,28 +150,24 @@ class _SphereCheck:
 class Pipeline:
     """The services of one system as processes, the operator behind a simulated Vision Pro."""
 
-    def __init__(self, system: str, out_dir: Path, *, codegen: bool, say: Any) -> None:
-        self.system, self.out_dir, self.say = system, out_dir, say
+    def __init__(self, system: str, out_dir: Path, *, codegen: bool) -> None:
+        self.system = system
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.operator = ScriptedOperator()
         live = Script("operator", "the scripted task operator", math.inf, self.operator.at)
         sim_cfg = SimulatorConfig(port=free_tcp_port())
         self.vision_pro = Simulator(sim_cfg, source=lambda: ScriptedSource(
             live, new_pose_hz=sim_cfg.new_pose_hz, tremor_mm=sim_cfg.tremor_mm, hand_scale=1.0, loop=False))
-        sets = SYSTEMS[system]
-
-        def svc(name: str, *extra: str) -> ProcessSpec:  # services log warnings and errors only
-            join = ("--listen", self.endpoint) if name == "router" else ("--connect", self.endpoint)
-            return ProcessSpec.bunny(name, *join, *[a for kv in ("log_level=warning", *extra) for a in ("--set", kv)])
-
-        self.supervisor = Supervisor([
-            svc("router"),
-            svc("robot-driver", "sim.viewer=false"),
-            svc("arm-control", f"solver.codegen={str(codegen).lower()}", *sets["arm-control"]),
-            svc("hand-retarget", *sets["hand-retarget"]),
-            svc("recorder", f"output_dir={out_dir}"),
-            svc("pose-bridge", f"port={sim_cfg.port}"),
-        ], RestartPolicy(initial_s=0.5, max_s=2.0))
+        sets = {
+            "robot-driver": ["sim.viewer=false"],
+            "arm-control": [f"solver.codegen={str(codegen).lower()}", *SYSTEMS[system]["arm-control"]],
+            "hand-retarget": list(SYSTEMS[system]["hand-retarget"]),
+            "recorder": [f"output_dir={out_dir}"],
+            "pose-bridge": [f"port={sim_cfg.port}"],
+        }
+        quiet = {name: ["log_level=warning", *sets.get(name, [])] for name in SERVICES}  # warnings and errors only
+        self.supervisor = Supervisor(stack(self.endpoint, SERVICES, router=True, sets=quiet),
+                                     RestartPolicy(initial_s=0.5, max_s=2.0))
         self.trace = _Trace()
         self._world: World | None = None
         self._world_lock = threading.Lock()
@@ -237,9 +233,7 @@ class Pipeline:
                       EpisodeRequest(action="start", task=task.name, operator=f"scripted ({self.system})",
                                      notes=f"seed {seed}", init_mode=task.init_mode),  # type: ignore[arg-type]
                       EpisodeStatus)
-        holds0 = self.trace.counter("arm-control", ("left/hold", "right/hold"))
-        clamps0 = self.trace.clamps()
-        backoffs0 = self.trace.counter("arm-control", ("left/safety_backoff", "right/safety_backoff"))
+        counts0 = self.trace.safety_counts()
         self.trace.reset()
         t0 = time.monotonic()
         op.play(task.steps())
@@ -268,22 +262,15 @@ class Pipeline:
         with self.trace.lock:
             q = {s: list(v) for s, v in self.trace.q.items()}
         row = episode_row(Path(status.path))
-        return TrialResult(
-            task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len, row.delta_qpos_rad,
-            self.trace.clamps() - clamps0,
-            self.trace.counter("arm-control", ("left/hold", "right/hold")) - holds0,
-            self.trace.counter("arm-control", ("left/safety_backoff", "right/safety_backoff")) - backoffs0,
-            _SPHERES().min_m(q), list(op.step_log), status.path)
+        clamped, holds, backoffs = (int(n) for n in self.trace.safety_counts() - counts0)
+        return TrialResult(task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len,
+                           row.delta_qpos_rad, clamped, holds, backoffs, _sphere_check().min_m(q),
+                           list(op.step_log), status.path)
 
 
-_SPHERE_CHECK: _SphereCheck | None = None
-
-
-def _SPHERES() -> _SphereCheck:  # one per process, built on first use (~1 s)
-    global _SPHERE_CHECK
-    if _SPHERE_CHECK is None:
-        _SPHERE_CHECK = _SphereCheck()
-    return _SPHERE_CHECK
+@functools.cache
+def _sphere_check() -> _SphereCheck:  # one per process, built on first use (~1 s)
+    return _SphereCheck()
 
 
 # ---------------------------------------------------------------------------- the suite
@@ -293,7 +280,7 @@ def run(tasks: list[str], trials: int, seed: int, systems: list[str], out_dir: P
     results: list[TrialResult] = []
     for system in systems:
         say(f"[{system}] starting the pipeline ...")
-        with Pipeline(system, out_dir / system, codegen=codegen, say=say) as pipe:
+        with Pipeline(system, out_dir / system, codegen=codegen) as pipe:
             for name in tasks:
                 for k in range(trials):
                     r = pipe.trial(TASKS[name], seed + k)
