@@ -299,8 +299,11 @@ def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, mo
     compiled = ArmController("left", cfg)
     from bunny_services.arm_control import controller as ctl_mod
     ctl_mod._SOLVERS.clear()  # a new process would look up the disk cache again: no rebuild
+    ctl_mod.get_measure.cache_clear()
     ArmController("left", cfg)
-    assert len(builds) == 1 and len(list(tmp_path.glob("*/solver.so"))) == 1
+    built = sorted(b[0].name() for b in builds)  # the solver, and both arms' safety-filter kinematics
+    assert built == ["arm_gn", "geometry_left", "geometry_right"]
+    assert len(list(tmp_path.glob("*/solver.so"))) == 3
     T = fast.models.fine.T_world_ee(Q_HOME)
     T[:3, 3] += [0.05, -0.03, 0.02]
     a, b = fast.step(Q_HOME, T, dt_s=DT).q_rad, compiled.step(Q_HOME, T, dt_s=DT).q_rad
@@ -323,7 +326,8 @@ def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_
     ctl_mod._SOLVERS.clear()  # a new process looks the library up on disk: no rebuild
     again = ArmController("left", cfg)
     assert again.solver.compiled and again.solver is not compiled.solver
-    assert len(builds) == 1 and len(list(tmp_path.glob("*/solver.so"))) == 1
+    assert sorted(b[0].name() for b in builds) == ["arm_ipopt", "geometry_left", "geometry_right"]
+    assert len(list(tmp_path.glob("*/solver.so"))) == 3
     T0 = plain.models.fine.T_world_ee(Q_HOME)
     q_a, q_b = Q_HOME.copy(), Q_HOME.copy()
     for dp in ([0.05, -0.03, 0.02], [0.0, 0.04, -0.03], [-0.04, 0.0, 0.05], [0.02, 0.02, 0.02]):
@@ -354,6 +358,32 @@ def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None
     T[:3, 3] += [0.002, 0.0, 0.0]  # within one tick's v_max·dt
     st = ctl.step(Q_HOME, T, dt_s=DT)
     assert st.solve is not None and st.solve.success and st.pos_err_m < 1e-4
+
+
+@pytest.mark.parametrize("codegen", [True, False])
+def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen: bool, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from bunny_services.arm_control.checks import Measure, reference_measure
+    from bunny_services.arm_control.kinematics import sample_configurations
+
+    models, other = arm_models("left"), arm_models("right")
+    measure = Measure.build(models, codegen=codegen, cache_dir=tmp_path)
+    other_measure = Measure.build(other, codegen=codegen, cache_dir=tmp_path)
+    assert measure.compiled == codegen
+    Q = sample_configurations(models.fine.model, 150, seed=11)
+    Q_other = sample_configurations(other.fine.model, 150, seed=12)
+    actives = []
+    for q, q_other in zip(Q, Q_other, strict=True):
+        fine, coarse = other_measure.spheres(q_other)
+        assert np.abs(fine - np.c_[other.fine.centers_world(q_other), other.fine.radii_m]).max() < 1e-12
+        assert np.abs(coarse - np.c_[other.coarse.centers_world(q_other), other.coarse.radii_m]).max() < 1e-12
+        for o in (fine, None):
+            got, want = measure(q, o, 0.06, 0.015), reference_measure(models, q, o, 0.06, 0.015)
+            for a, b in ((got.self_m, want.self_m), (got.other_m, want.other_m), (got.env_m, want.env_m)):
+                assert a == b or abs(a - b) < 1e-9
+            assert got.active == want.active
+            assert np.abs(got.J - want.J).max() < 1e-12 and np.abs(got.T_world_ee - want.T_world_ee).max() < 1e-12
+            actives.append(want.active)
+    assert min(actives) < max(actives)  # the samples include configurations near contact and far from it
 
 
 # ----------------------------------------------------------------------------- teleop

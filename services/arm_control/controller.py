@@ -22,6 +22,7 @@ import numpy as np
 from bunny.frames import rotation_angle
 from bunny.robots import Side
 
+from .checks import Measure
 from .config import ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
     FIXED_HEIGHT_LINKS,
@@ -32,7 +33,7 @@ from .kinematics import (
     prune_structural_pairs,
     sigma_min,
 )
-from .objective import FLOOR_Z, OBSTACLE_BOXES, ProblemSpec, build_problem, pack_params
+from .objective import ProblemSpec, build_problem, pack_params
 from .solver import CODEGEN_VERSION, NlpSolver, SolveOutput
 
 #: A self pair that never separates further than this over the joint range is structure, not a
@@ -104,6 +105,14 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolve
     return _SOLVERS[key], spec
 
 
+@functools.cache
+def get_measure(side: Side, codegen: bool, cache_dir: str | None) -> Measure:
+    """The safety filter's compiled measurements of one arm, built once per process."""
+    from pathlib import Path
+
+    return Measure.build(arm_models(side), codegen=codegen, cache_dir=Path(cache_dir) if cache_dir else None)
+
+
 @dataclass(frozen=True)
 class Checks:
     """What the safety filter measures at one q."""
@@ -132,11 +141,6 @@ class ArmStep:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
-def _box_sdf_np(c: np.ndarray, center: tuple, half: tuple) -> np.ndarray:
-    d = np.abs(c - np.asarray(center)) - np.asarray(half)
-    return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
-
-
 class ArmController:
     """Solve and filter one arm. Pure logic: numpy in, numpy out."""
 
@@ -153,38 +157,26 @@ class ArmController:
         self.q_lo = m.q_min_rad + s.limit_inset_rad
         self.q_hi = m.q_max_rad - s.limit_inset_rad
         self.v_max = np.asarray(s.v_max_rad_s, float)
-        pairs = np.asarray(m.self_pairs, dtype=np.int64).reshape(-1, 2)
-        self._pi, self._pj = pairs[:, 0], pairs[:, 1]
-        self._r = self.models.fine.radii_m
+        sc = config.solver
+        self.measure = get_measure(side, sc.codegen, sc.cache_dir)
+        self._other_measure = get_measure("right" if side == "left" else "left", sc.codegen, sc.cache_dir)
+        self._act_m, self._act_env_m = s.margin_m + s.activation_m, s.env_margin_m + s.env_activation_m
 
     # -- geometry of the other arm, as this arm sees it
     def other_spheres(self, q_other: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r of the other arm at ``q_other``."""
         if q_other is None:
             return None, None
-        om = self.other_models
-        fine = np.c_[om.fine.centers_world(q_other), om.fine.radii_m]
-        coarse = np.c_[om.coarse.centers_world(q_other), om.coarse.radii_m]
-        return fine, coarse
+        return self._other_measure.spheres(q_other)
 
     def checks(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, int]:
-        C = self.models.fine.centers_world(q)
-        r = self._r
-        d_self = np.linalg.norm(C[self._pi] - C[self._pj], axis=1) - r[self._pi] - r[self._pj]
-        mv = self.models.moving_fine
-        Cm, rm = C[mv], r[mv]
-        env = [_box_sdf_np(Cm, c, h) - rm for c, h in OBSTACLE_BOXES] + [Cm[:, 2] - FLOOR_Z - rm]
-        d_env = np.concatenate(env)
-        if other_fine is not None:
-            d_other = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2)
-                       - rm[:, None] - other_fine[None, :, 3]).ravel()
-        else:
-            d_other = np.array([np.inf])
-        sig = sigma_min(self.models.fine.jac(q))
-        s = self.config.safety
-        act, act_env = s.margin_m + s.activation_m, s.env_margin_m + s.env_activation_m
-        active = int((d_self < act).sum() + (d_env < act_env).sum() + (d_other < act).sum())
-        return Checks(float(d_self.min()), float(d_other.min()), float(d_env.min()), sig), active
+        c, active, _ = self._checks(q, other_fine)
+        return c, active
+
+    def _checks(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, int, np.ndarray]:
+        """The checks at ``q``, the pairs within activation and ``T_world_ee`` (one compiled call)."""
+        m = self.measure(q, other_fine, self._act_m, self._act_env_m)
+        return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J)), m.active, m.T_world_ee
 
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
         s = self.config.safety
@@ -224,8 +216,8 @@ class ArmController:
         lo, hi = self.bounds(q_prev, dt_s, startup)
         if self.dls:
             return self._dls_step(q_prev, T, lo, hi, other_fine)
-        sig_prev = sigma_min(self.models.fine.jac(q_prev))
-        sin_active = bool(self.config.terms.singularity and sig_prev < s.s_low)
+        c_prev, active_prev, T_prev = self._checks(q_prev, other_fine)
+        sin_active = bool(self.config.terms.singularity and c_prev.sigma_min < s.s_low)
         scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
                    "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
                    "sin_active": float(sin_active), "d_act_m": s.margin_m + s.activation_m,
@@ -241,21 +233,19 @@ class ArmController:
         if rejected:
             q_sol = q0
         q_sol = np.clip(q_sol, lo, hi)  # the solver honours bounds to its tolerance: make it exact
-        c_prev, _ = self.checks(q_prev, other_fine)
-        kept, q_cmd, c_cmd, active = 0.0, q0, None, 0
+        kept, q_cmd, c_cmd, active, T_cmd = 0.0, q0, None, 0, T_prev
         t = 1.0
         for _ in range(s.filter_steps):
             q_try = np.clip(q_prev + t * (q_sol - q_prev), lo, hi)
-            c_try, act = self.checks(q_try, other_fine)
+            c_try, act, T_try = self._checks(q_try, other_fine)
             if self._acceptable(c_try, c_prev):
-                kept, q_cmd, c_cmd, active = t, q_try, c_try, act
+                kept, q_cmd, c_cmd, active, T_cmd = t, q_try, c_try, act, T_try
                 break
             t *= 0.5
         if c_cmd is None:  # nothing along the step passed: hold (q0 is q_prev clipped into the bounds)
-            c_cmd, active = self.checks(q0, other_fine)
+            c_cmd, active, T_cmd = self._checks(q0, other_fine)
             if not self._acceptable(c_cmd, c_prev):
-                q_cmd, (c_cmd, active) = q_prev.copy(), self.checks(q_prev, other_fine)
-        T_cmd = self.models.fine.T_world_ee(q_cmd)
+                q_cmd, c_cmd, active, T_cmd = q_prev.copy(), c_prev, active_prev, T_prev
         pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
         rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
         return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected)

@@ -59,13 +59,18 @@ class ProblemSpec:
     def key(self, model: ArmModel, extra: dict | None = None) -> str:
         """Hash of the spec, the model numbers and solver options: the cache key."""
         h = hashlib.sha256(json.dumps({**asdict(self), **(extra or {})}, sort_keys=True).encode())
-        for M in (*model.M_parent_joint, model.T_world_base, model.T_j7_ee):
-            h.update(np.round(M, 12).tobytes())
-        for s in model.spheres:
-            h.update(np.round(np.r_[s.center_m, s.radius_m, s.joint], 12).tobytes())
-        h.update(np.asarray(model.self_pairs, dtype=np.int64).tobytes())
-        h.update(repr(OBSTACLE_BOXES).encode() + repr(FLOOR_Z).encode())
+        hash_model(h, model)
         return h.hexdigest()[:16]
+
+
+def hash_model(h: hashlib._Hash, model: ArmModel) -> None:
+    """Feed what generated code depends on to ``h``: the model's numbers and the obstacles."""
+    for M in (*model.M_parent_joint, model.T_world_base, model.T_j7_ee):
+        h.update(np.round(M, 12).tobytes())
+    for s in model.spheres:
+        h.update(np.round(np.r_[s.center_m, s.radius_m, s.joint], 12).tobytes())
+    h.update(np.asarray(model.self_pairs, dtype=np.int64).tobytes())
+    h.update(repr(OBSTACLE_BOXES).encode() + repr(FLOOR_Z).encode())
 
 
 @dataclass

@@ -8,11 +8,13 @@ and built at most once per machine, whatever the number of tests or processes.
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import logging
 import os
 import shutil
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -87,7 +89,7 @@ class NlpSolver:
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 0)
         gn_hess = ca.Function("nlp_hess_l", [problem.x, problem.p, lam_f, lam_g],
                               [lam_f * problem.H_gn], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-        self._compiled: ca.Function | None = None
+        self._compiled: CFunction | None = None
         cache = cache_dir or default_cache_dir()
         if kind == "ipopt":
             opts = {**IPOPT_OPTIONS, "ipopt.max_iter": max_iter, "ipopt.tol": tol, **IPOPT_EXTRA}
@@ -113,10 +115,7 @@ class NlpSolver:
             if codegen:
                 lib = compile_cached(self._solver, key, cache, _solver_source)
                 if lib is not None:
-                    try:
-                        self._compiled = ca.external(self._solver.name(), str(lib))
-                    except RuntimeError as exc:
-                        raise SolverBuildError(f"cannot load {lib}: {exc}") from exc
+                    self._compiled = CFunction(self._solver, lib)
                     self.compiled = True
         else:
             raise ValueError(f"unknown solver kind {kind!r} (gauss_newton, ipopt)")
@@ -127,10 +126,10 @@ class NlpSolver:
     def solve(self, q0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray) -> SolveOutput:
         t0 = time.perf_counter()
         if self._compiled is not None:
-            out = self._compiled(x0=q0, p=p, lbx=lbx, ubx=ubx)
+            x, f, *_ = self._compiled(q0, p, lbx, ubx)
             solve_s = time.perf_counter() - t0
-            q = np.asarray(out["x"]).ravel()
-            return SolveOutput(q, -1, bool(np.all(np.isfinite(q))), solve_s, float(out["f"]))
+            q = x.ravel()
+            return SolveOutput(q, -1, bool(np.all(np.isfinite(q))), solve_s, float(f[0, 0]))
         args = {"x0": q0, "p": p, "lbx": lbx, "ubx": ubx}
         if self.kind == "ipopt" and self._lam_x is not None:
             args["lam_x0"] = self._lam_x
@@ -179,6 +178,57 @@ def compile_cached(fn: ca.Function, key: str, cache_dir: Path,
             if not lib.exists():
                 _build(fn, folder, lib, source)
     return lib
+
+
+class CFunction:
+    """A generated, compiled CasADi function called through ctypes on preallocated numpy buffers.
+
+    Through ``ca.external`` each call converts every input and output between numpy and DM
+    (~10 µs an output: more than a small kinematics function computes). Here the generated
+    entry point reads and writes numpy memory directly. Dense inputs and outputs only
+    (``ca.densify`` them when building). Inputs not passed keep the function's defaults. Calls
+    are serialised by a lock; results are copies.
+    """
+
+    def __init__(self, fn: ca.Function, lib: Path) -> None:
+        name = fn.name()
+        for kind, n in (("in", fn.n_in()), ("out", fn.n_out())):
+            for i in range(n):
+                sp = fn.sparsity_in(i) if kind == "in" else fn.sparsity_out(i)
+                if not sp.is_dense():
+                    raise ValueError(f"{name}: {kind}put {i} is not dense (ca.densify it)")
+        try:
+            self._lib = ctypes.CDLL(str(lib))
+            self._eval = getattr(self._lib, name)
+            work = getattr(self._lib, f"{name}_work")
+        except (OSError, AttributeError) as exc:
+            raise SolverBuildError(f"cannot load {name} from {lib}: {exc}") from exc
+        sizes = [ctypes.c_longlong() for _ in range(4)]  # casadi_int: long long in generated code
+        if work(*map(ctypes.byref, sizes)) != 0:
+            raise SolverBuildError(f"{name}_work failed")
+        sz_arg, sz_res, sz_iw, sz_w = (max(1, v.value) for v in sizes)
+        self._ins = [np.full((fn.size1_in(i), fn.size2_in(i)), fn.default_in(i), order="F") for i in range(fn.n_in())]
+        self._outs = [np.zeros((fn.size1_out(i), fn.size2_out(i)), order="F") for i in range(fn.n_out())]
+        self._iw = np.zeros(sz_iw, dtype=np.int64)
+        self._w = np.zeros(sz_w)
+        ptrs = ctypes.c_void_p * max(sz_arg, sz_res)
+        self._arg = ptrs(*[a.ctypes.data for a in self._ins])
+        self._res = ptrs(*[a.ctypes.data for a in self._outs])
+        self._eval.restype = ctypes.c_int
+        self._eval.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        self._call_args = (self._arg, self._res, self._iw.ctypes.data, self._w.ctypes.data, 0)
+        self._name = name
+        self._lock = threading.Lock()
+
+    def __call__(self, *inputs: np.ndarray | float) -> list[np.ndarray]:
+        if len(inputs) > len(self._ins):
+            raise TypeError(f"{self._name} takes {len(self._ins)} inputs, got {len(inputs)}")
+        with self._lock:
+            for buf, x in zip(self._ins, inputs):  # noqa: B905 (the rest keep their defaults)
+                buf[...] = np.reshape(x, buf.shape, order="F")
+            if self._eval(*self._call_args) != 0:
+                raise RuntimeError(f"{self._name} failed")
+            return [o.copy() for o in self._outs]
 
 
 def _compiler() -> str | None:

@@ -1,0 +1,148 @@
+"""The safety filter's measurements at one q: one compiled kinematics call, a few array operations.
+
+The filter measures every candidate q on the fine sphere model (~1,300 self pairs, ~5,000 pairs
+with the other arm, the table, pedestal and floor) plus the Jacobian; it runs two to eight times
+per arm per frame. Done pair group by pair group, with three uncompiled CasADi calls, that took
+~0.5 ms a call, more than the solver. :func:`reference_measure` keeps that plain form as the
+specification :class:`Measure` is tested against.
+
+    measure = Measure.build(models, codegen=True, cache_dir=None)
+    m = measure(q, other_fine, act_m=0.06, act_env_m=0.015)   # Measurement
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import casadi as ca
+import numpy as np
+
+from .objective import FLOOR_Z, OBSTACLE_BOXES, hash_model
+from .solver import CFunction, compile_cached, default_cache_dir
+
+if TYPE_CHECKING:
+    from .controller import ArmModels
+
+#: Bumped when the generated functions change (part of the cache key).
+CHECKS_VERSION = 2
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Surface distances [m] (min over each group), pairs within activation, and the ee."""
+
+    self_m: float
+    other_m: float  # inf without another arm
+    env_m: float
+    active: int
+    J: np.ndarray  # (6, 7) world-aligned geometric Jacobian at the ee
+    T_world_ee: np.ndarray  # (4, 4)
+
+
+def _box_sdf_np(c: np.ndarray, center: tuple, half: tuple) -> np.ndarray:
+    d = np.abs(c - np.asarray(center)) - np.asarray(half)
+    return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+
+
+def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray | None,
+                      act_m: float, act_env_m: float) -> Measurement:
+    """The measurements in plain numpy (``other_fine``: (n, 4) world spheres x, y, z, r, or None)."""
+    kin = models.fine
+    C, r = kin.centers_world(q), kin.radii_m
+    pairs = np.asarray(kin.model.self_pairs, dtype=np.int64).reshape(-1, 2)
+    pi, pj = pairs[:, 0], pairs[:, 1]
+    d_self = np.linalg.norm(C[pi] - C[pj], axis=1) - r[pi] - r[pj]
+    mv = models.moving_fine
+    Cm, rm = C[mv], r[mv]
+    d_env = np.concatenate([_box_sdf_np(Cm, c, h) - rm for c, h in OBSTACLE_BOXES] + [Cm[:, 2] - FLOOR_Z - rm])
+    if other_fine is not None:
+        d_other = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2)
+                   - rm[:, None] - other_fine[None, :, 3]).ravel()
+    else:
+        d_other = np.array([np.inf])
+    active = int((d_self < act_m).sum() + (d_env < act_env_m).sum() + (d_other < act_m).sum())
+    return Measurement(float(d_self.min()), float(d_other.min()), float(d_env.min()), active,
+                       kin.jac(q), kin.T_world_ee(q))
+
+
+def _geometry_function(models: ArmModels) -> ca.Function:
+    """``geometry(q) -> (fine spheres (4, n): x, y, z, r; coarse (4, k); J; p_ee; R_ee)``.
+
+    Only the kinematics is generated: unrolled, the ~7,000 pair distances made a 1.6 MB library
+    slower than numpy (instruction cache); numpy does the pairs in a few calls.
+    """
+    fine, coarse = models.fine, models.coarse
+    return ca.Function(
+        f"geometry_{models.side}", [fine.q_sym],
+        [ca.densify(e) for e in (ca.vertcat(fine.sphere_centers, ca.DM(fine.radii_m).T),
+                                 ca.vertcat(coarse.sphere_centers, ca.DM(coarse.radii_m).T),
+                                 fine.J, fine.p_ee, fine.R_ee)],
+        ["q"], ["fine", "coarse", "J", "p_ee", "R_ee"])
+
+
+class Measure:
+    """The measurements of one arm at a q (and its world spheres, for the other arm).
+
+    Distances come from one product per call: ``|a − b|² = |a|² + |b|² − 2 a·b`` for this arm's
+    spheres against its own and the other arm's, then the checked pairs are picked out of it.
+    """
+
+    def __init__(self, models: ArmModels, geometry: ca.Function | CFunction, compiled: bool) -> None:
+        self._geometry = geometry
+        self.compiled = compiled
+        kin = models.fine
+        n = len(kin.model.spheres)
+        self._r = kin.radii_m
+        pairs = np.asarray(kin.model.self_pairs, dtype=np.int64).reshape(-1, 2)
+        self._self_flat = pairs[:, 0] * n + pairs[:, 1]  # into the (n, n) distance matrix
+        self._self_rsum = self._r[pairs[:, 0]] + self._r[pairs[:, 1]]
+        self._mv = np.asarray(models.moving_fine, dtype=np.int64)
+        self._rm = self._r[self._mv]
+        self._box_c = np.array([c for c, _ in OBSTACLE_BOXES])[:, None, :]
+        self._box_h = np.array([h for _, h in OBSTACLE_BOXES])[:, None, :]
+
+    @classmethod
+    def build(cls, models: ArmModels, *, codegen: bool, cache_dir: Path | None = None) -> Measure:
+        geometry = _geometry_function(models)
+        if codegen:
+            h = hashlib.sha256(f"geometry {CHECKS_VERSION} {models.side}".encode())
+            for m in (models.fine.model, models.coarse.model):
+                hash_model(h, m)
+            lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir())
+            if lib is not None:
+                return cls(models, CFunction(geometry, lib), True)
+        return cls(models, geometry, False)
+
+    def __call__(self, q: np.ndarray, other_fine: np.ndarray | None, act_m: float, act_env_m: float) -> Measurement:
+        fine, _, J, p, R = self._geometry(q)
+        C = np.asarray(fine)[:3].T  # (n, 3); np.asarray: the uncompiled fallback returns DMs
+        sq = np.einsum("ij,ij->i", C, C)
+        d_self = np.sqrt(np.maximum((sq[:, None] + sq[None, :] - 2.0 * (C @ C.T)).take(self._self_flat), 0.0))
+        d_self -= self._self_rsum
+        Cm, rm = C[self._mv], self._rm
+        d = np.abs(Cm[None] - self._box_c) - self._box_h  # (boxes, m, 3)
+        d_box = np.sqrt(np.einsum("bij,bij->bi", dp := np.maximum(d, 0.0), dp)) + np.minimum(d.max(-1), 0.0) - rm
+        d_floor = Cm[:, 2] - FLOOR_Z - rm
+        active = np.count_nonzero(d_self < act_m) + np.count_nonzero(d_box < act_env_m) + \
+            np.count_nonzero(d_floor < act_env_m)
+        other_m = float("inf")
+        if other_fine is not None:
+            Co = other_fine[:, :3]
+            d2 = sq[self._mv][:, None] + np.einsum("ij,ij->i", Co, Co)[None, :] - 2.0 * (Cm @ Co.T)
+            d_other = np.sqrt(np.maximum(d2, 0.0)) - rm[:, None] - other_fine[None, :, 3]
+            other_m = float(d_other.min())
+            active += np.count_nonzero(d_other < act_m)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.asarray(R), np.asarray(p).ravel()
+        return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())),
+                           int(active), np.asarray(J), T)
+
+    def spheres(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r at ``q``."""
+        fine, coarse, *_ = self._geometry(q)
+        return np.asarray(fine).T, np.asarray(coarse).T
+
+
