@@ -175,18 +175,34 @@ class Latest(Generic[M]):
     """Latest-only subscription (a ring of one): what a fixed-rate control loop reads.
 
     :meth:`get` returns the newest valid message seen so far (or None), never blocks, and never
-    returns a message older than one already returned.
+    returns a message older than one already returned. With ``wake``, every arriving sample also
+    sets that event (a loop waiting on it reacts at once; decoding still happens in :meth:`get`).
     """
 
-    def __init__(self, bus: Bus, key: str, cls: type[M]) -> None:
+    def __init__(self, bus: Bus, key: str, cls: type[M], wake: threading.Event | None = None) -> None:
         self._bus = bus
         self._cls = cls
         self.key = key
-        self._sub = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
         self._last: Received[M] | None = None
+        self._wake = wake
+        if wake is None:
+            self._sub = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        else:  # a ring of one by hand: the newest sample replaces any not yet taken
+            self._slot: zenoh.Sample | None = None
+            self._slot_lock = threading.Lock()
+            self._sub = bus.session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._slot_lock:
+            self._slot = sample
+        self._wake.set()  # type: ignore[union-attr]
 
     def get(self) -> Received[M] | None:
-        sample = self._sub.try_recv()
+        if self._wake is None:
+            sample = self._sub.try_recv()
+        else:
+            with self._slot_lock:
+                sample, self._slot = self._slot, None
         if sample is not None:
             received = self._bus._decode(sample, self._cls)
             if received is not None:
@@ -270,8 +286,8 @@ class Bus:
         self._handles.append(sub)
         return sub
 
-    def latest(self, key: str, cls: type[M]) -> Latest[M]:
-        latest = Latest(self, key, cls)
+    def latest(self, key: str, cls: type[M], wake: threading.Event | None = None) -> Latest[M]:
+        latest = Latest(self, key, cls, wake)
         self._handles.append(latest._sub)
         return latest
 

@@ -7,6 +7,13 @@
 
 Deadlines are absolute (no drift). A tick whose work ran past the next deadline is an
 *overrun*: the loop does not try to catch up with a burst, it skips to the next deadline ahead.
+
+A loop that must also react at once to new input (apply a command as it arrives, not up to a
+period later) passes an event that the input's subscriber sets::
+
+    while loop.wait(stop, wake=arrived):
+        if loop.woken: ...      # early, for new input; the tick schedule is unchanged
+        else: ...               # a tick
 """
 
 from __future__ import annotations
@@ -32,21 +39,36 @@ class RateLoop:
         self._ticks = 0
         self._overruns = 0
         self._lock = threading.Lock()
+        self.woken = False  # the last wait returned early for ``wake``, not for a tick
 
-    def wait(self, stop: threading.Event) -> bool:
-        """Sleep until the next tick. Returns False (at once) when ``stop`` is set."""
+    #: Longest single wait on a ``wake`` event, so that ``stop`` is still seen promptly [s].
+    STOP_POLL_S = 0.05
+
+    def wait(self, stop: threading.Event, wake: threading.Event | None = None) -> bool:
+        """Sleep until the next tick, or until ``wake`` is set (then :attr:`woken` is True and
+        the event is cleared). Returns False (at once) when ``stop`` is set."""
         now = time.monotonic_ns()
         if self._next_ns is None:
             self._next_ns = now
         else:
-            self._next_ns += self.period_ns
-            if now > self._next_ns:  # the last tick's work overran this deadline
-                missed = (now - self._next_ns) // self.period_ns + 1
-                with self._lock:
-                    self._overruns += 1
-                self._next_ns += missed * self.period_ns
-            if stop.wait(max(0, self._next_ns - now) * 1e-9):
-                return False
+            if not self.woken:  # after an early wake the deadline stays (passed: tick at once)
+                self._next_ns += self.period_ns
+                if now > self._next_ns:  # the last tick's work overran this deadline
+                    missed = (now - self._next_ns) // self.period_ns + 1
+                    with self._lock:
+                        self._overruns += 1
+                    self._next_ns += missed * self.period_ns
+            self.woken = False
+            if wake is None:
+                if stop.wait(max(0, self._next_ns - now) * 1e-9):
+                    return False
+            else:
+                while (left_ns := self._next_ns - time.monotonic_ns()) > 0 and not stop.is_set():
+                    if wake.wait(min(left_ns * 1e-9, self.STOP_POLL_S)):
+                        wake.clear()
+                        self.woken = True
+                        return not stop.is_set()
+        self.woken = False
         if stop.is_set():
             return False
         tick = time.monotonic_ns()

@@ -94,6 +94,26 @@ def test_latest_returns_only_the_newest_valid_message_without_blocking(router: I
     assert got is not None and got.msg.source_seq == 49 and got.age_s < 5
 
 
+def test_latest_with_a_wake_event_sets_it_on_arrival_and_still_keeps_only_the_newest(router: InProcessRouter) -> None:
+    tx, rx = router.client("tx"), router.client("rx")
+    key = keys.arm_command("left")
+    arrived = threading.Event()
+    latest = rx.latest(key, ArmJointCommand, wake=arrived)
+    pub = tx.publisher(key, ArmJointCommand)
+    wait_for(lambda: pub.has_subscribers)
+    assert latest.get() is None and not arrived.is_set()
+    pub.put(_cmd(0))
+    assert arrived.wait(2.0)
+    for i in range(1, 20):
+        pub.put(_cmd(i))
+    wait_for(lambda: latest.get() is not None and latest.get().msg.source_seq == 19)  # type: ignore[union-attr]
+    arrived.clear()
+    tx.session.put(key, b"not a message")  # wakes, but the last good message stays the newest
+    wait_for(arrived.is_set)
+    got = latest.get()
+    assert got is not None and got.msg.source_seq == 19
+
+
 def test_request_reply_and_its_failures(router: InProcessRouter) -> None:
     server, client = router.client("server"), router.client("client")
     key = keys.rpc("arm-control", "clutch")

@@ -72,6 +72,29 @@ def test_commands_in_applied_commands_states_and_touch_out_at_their_rates(router
     assert seqs == sorted(seqs)
 
 
+@pytest.mark.parametrize("on_arrival", [True, False])
+def test_a_command_reaches_the_motors_as_it_arrives_not_at_the_next_tick(router: InProcessRouter, on_arrival: bool) -> None:
+    c = router.client("operator")
+    applied: dict[int, float] = {}
+    c.subscribe(keys.applied_arm_command("left"), ArmJointCommand,
+                lambda r: applied.setdefault(r.msg.source_seq, time.monotonic()))
+    arm = c.publisher(keys.arm_command("left"), ArmJointCommand)
+    sent: dict[int, float] = {}
+    # 20 ms ticks: at the tick a command waits 10 ms on average; on arrival, only the two hops
+    cfg = config(router, control_hz=50.0, state_hz=50.0, tactile_hz=50.0, apply_on_arrival=on_arrival)
+    with ServiceThread(RobotDriver, cfg):
+        wait_for(lambda: len(applied) > 0)  # the driver runs (holds go out with the states)
+        for seq in range(40):
+            sent[seq] = time.monotonic()
+            arm.put(ArmJointCommand(side="left", stamp_ns=time.time_ns(), source_seq=seq, q_rad=HOME))
+            time.sleep(0.027)  # not a multiple of the tick: arrivals at every phase of it
+        wait_for(lambda: 39 in applied)
+    latency_ms = sorted((applied[s] - sent[s]) * 1e3 for s in sent if s in applied)
+    assert len(latency_ms) >= 38
+    median = latency_ms[len(latency_ms) // 2]
+    assert (median < 4.0) if on_arrival else (median > 4.0), latency_ms
+
+
 def test_bad_commands_are_rejected_counted_and_move_nothing(router: InProcessRouter) -> None:
     c = router.client("operator")
     stats = collect(c, keys.stats("robot-driver", "t"), ServiceStats)

@@ -73,6 +73,18 @@ def test_rate_loop_counts_overruns_and_skips_ahead_instead_of_bursting() -> None
     assert loop.take_stats().overruns == 1
 
 
+def test_rate_loop_wakes_early_for_new_input_without_moving_its_ticks() -> None:
+    loop, stop, wake = RateLoop(10.0), threading.Event(), threading.Event()
+    assert loop.wait(stop, wake) and not loop.woken  # the first tick
+    t0 = time.monotonic()
+    threading.Timer(0.02, wake.set).start()
+    assert loop.wait(stop, wake) and loop.woken and not wake.is_set()  # early, and the event consumed
+    assert time.monotonic() - t0 < 0.07
+    assert loop.wait(stop, wake) and not loop.woken  # the tick still comes on its 100 ms schedule
+    assert 0.08 < time.monotonic() - t0 < 0.2
+    assert loop.take_stats().ticks == 2  # wakes are not ticks
+
+
 def test_rate_loop_returns_at_once_when_stopped() -> None:
     loop, stop = RateLoop(0.5), threading.Event()
     assert loop.wait(stop)

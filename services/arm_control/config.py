@@ -110,7 +110,7 @@ class ArmControlConfig(ServiceConfig):
     solver: SolverConfig = Field(default_factory=SolverConfig)
     teleop: Teleop = Field(default_factory=Teleop)
     hold_publish_hz: float = Field(default=30.0, gt=0, description="rate of hold commands while not following [Hz]")
-    loop_hz: float = Field(default=500.0, gt=0, description="poll rate for new frames [Hz]")
+    loop_hz: float = Field(default=100.0, gt=0, description="rate of the staleness and hold checks (frames are solved as they arrive) [Hz]")
     state_resync_rad: float = Field(default=0.2, gt=0, description="measured q this far from the last command: restart from measured [rad]")
     require_other_arm: bool = Field(default=True, description="an arm only moves once the other arm's q is known (arm-arm checks)")
 

@@ -41,7 +41,9 @@ class ArmControl(Service[ArmControlConfig]):
         self.teleop = TeleopMapper(cfg.teleop)
         self.pubs: dict[Side, Publisher[ArmJointCommand]] = {
             s: self.bus.publisher(keys.arm_command(s), ArmJointCommand, qos=CONTROL) for s in SIDES}
-        self.frames: Latest[HandTrackingFrame] = self.bus.latest(keys.HAND_FRAMES, HandTrackingFrame)
+        self._frame_arrived = threading.Event()  # wakes the loop: a frame is solved as it arrives
+        self.frames: Latest[HandTrackingFrame] = self.bus.latest(keys.HAND_FRAMES, HandTrackingFrame,
+                                                                 wake=self._frame_arrived)
         self.states: dict[Side, Latest[JointState]] = {
             s: self.bus.latest(keys.joint_state(s), JointState) for s in SIDES}
         self.bus.serve(keys.rpc(self.name, "init"), ArmInitRequest, self._on_init)
@@ -75,7 +77,7 @@ class ArmControl(Service[ArmControlConfig]):
 
         loop = RateLoop(self.config.loop_hz)
         self.loops["control"] = loop
-        while loop.wait(stop):
+        while loop.wait(stop, wake=self._frame_arrived):
             self._sync_states()
             got = self.frames.get()
             now = time.monotonic()

@@ -94,6 +94,9 @@ class RobotDriverConfig(ServiceConfig):
     backend: str = Field(default="mujoco", description="mujoco (simulation) or hardware (xArm7 + Ability hands)")
     sides: list[Side] = Field(default_factory=lambda: ["left", "right"], min_length=1, max_length=2)
     control_hz: float = Field(default=200.0, ge=50, le=1000, description="Safety filter and command rate")
+    apply_on_arrival: bool = Field(
+        default=True, description="a new command passes the safety filter and goes to the motors as it arrives "
+        "(else at the next control tick: up to 1/control_hz later)")
     state_hz: float = Field(default=100.0, gt=0, description="Joint states and applied commands")
     tactile_hz: float = Field(default=100.0, gt=0)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)

@@ -70,6 +70,8 @@ class RobotDriver(Service[RobotDriverConfig]):
         self.safety = SafetyController(limits, GuardConfig(s.command_timeout_s, s.soft_start_scale,
                                                            s.soft_start_tolerance_rad))
         self.safety.start(measured(self.driver.read_state()))
+        # Commands wake the control loop: applied as they arrive, not up to a tick later.
+        self._arrived: threading.Event | None = threading.Event() if cfg.apply_on_arrival else None
         self._arm_in: dict[Side, Latest[ArmJointCommand]] = {}
         self._hand_in: dict[Side, Latest[HandJointCommand]] = {}
         self._seen: dict[str, Received[object] | None] = {}
@@ -79,8 +81,8 @@ class RobotDriver(Service[RobotDriverConfig]):
         self._pub_hand: dict[Side, Publisher[HandJointCommand]] = {}
         self._pub_touch: dict[Side, Publisher[TactileFrame]] = {}
         for side in self.sides:
-            self._arm_in[side] = self.bus.latest(keys.arm_command(side), ArmJointCommand)
-            self._hand_in[side] = self.bus.latest(keys.hand_command(side), HandJointCommand)
+            self._arm_in[side] = self.bus.latest(keys.arm_command(side), ArmJointCommand, wake=self._arrived)
+            self._hand_in[side] = self.bus.latest(keys.hand_command(side), HandJointCommand, wake=self._arrived)
             self._pub_state[side] = self.bus.publisher(keys.joint_state(side), JointState, qos=DATA)
             self._pub_arm[side] = self.bus.publisher(keys.applied_arm_command(side), ArmJointCommand, qos=DATA)
             self._pub_hand[side] = self.bus.publisher(keys.applied_hand_command(side), HandJointCommand, qos=DATA)
@@ -102,20 +104,26 @@ class RobotDriver(Service[RobotDriverConfig]):
         scene_every = max(1, round(cfg.control_hz / cfg.sim.scene_hz)) if self._pub_scene else 0
         tick, last_s = 0, None
         try:
-            while loop.wait(stop):
+            while loop.wait(stop, wake=self._arrived):
                 now_s = time.monotonic()
-                dt_s = 1.0 / cfg.control_hz if last_s is None else now_s - last_s
-                last_s = now_s
+                woken = loop.woken  # early, for a command: apply it; states wait for the tick
                 with self._lock:
                     new_command = self._take_commands(now_s)
+                    if woken and not new_command:
+                        continue  # nothing new was accepted (a duplicate or a rejection)
+                    dt_s = 1.0 / cfg.control_hz if last_s is None else now_s - last_s
+                    last_s = now_s
                     applied = self.safety.tick(now_s, dt_s)
                     self.driver.apply({s: SideTargets(*applied[s]) for s in self.sides})
-                    publish_state, publish_touch = tick % state_every == 0, tick % touch_every == 0
+                    publish_state = not woken and tick % state_every == 0
+                    publish_touch = not woken and tick % touch_every == 0
                     states = self.driver.read_state() if (publish_state or publish_touch) else None
-                # A newly applied command goes out on this tick (its stamp is when it reached the
+                # A newly applied command goes out at once (its stamp is when it reached the
                 # motors); otherwise the applied targets go out with the joint states.
                 if publish_state or new_command:
                     self._publish_applied(applied, time.time_ns())
+                if woken:
+                    continue
                 if states is not None:
                     self._publish(states, publish_state, publish_touch)
                 if scene_every and tick % scene_every == 0:
