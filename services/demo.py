@@ -39,7 +39,7 @@ from bunny.messages import (
     ServiceStats,
 )
 from bunny.testing import free_tcp_port
-from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, stack
+from bunny_services.up import NICE, ProcessSpec, RestartPolicy, Supervisor, parse_sets, stack
 
 SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
             "recorder", "visionpro-sim")
@@ -108,7 +108,7 @@ def _glove_boards(tmp: Path) -> tuple[list[ProcessSpec], list[str]]:
     for side in SIDES:
         link = tmp / f"glove-{side}"
         specs.append(ProcessSpec(f"glove-{side}", (str(build_dir / "glove_sim"), str(build_dir / "haptic_glove.elf"),
-                                                   "--link", str(link)), helper=True))
+                                                   "--link", str(link)), helper=True, nice=NICE["glove"]))
         sets.append(f"boards.{side}.port={link}")
     return specs, sets
 
@@ -129,7 +129,7 @@ def _pct(xs: list[float], q: float) -> float | None:
 
 
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
-        robot_sets: tuple[str, ...] = ()) -> dict[str, Any]:
+        sets: dict[str, list[str]] | None = None) -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
@@ -137,13 +137,15 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     tmp = Path(tempfile.mkdtemp(prefix="bunny-demo-"))
     boards, board_sets = _glove_boards(tmp)
 
-    services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True, sets={
-        "robot-driver": list(robot_sets),
-        "arm-control": ["solver.codegen=false"],  # no 50 s C build on a fresh install
+    # arm-control compiles its solvers once, in the background on a fresh install (uncompiled until then)
+    ours = {
         "haptics-driver": [*board_sets, f"calibration.directory={tmp / 'calibration'}", "calibration.duration_s=2.0"],
         "recorder": [f"output_dir={out_dir}"],
         "pose-bridge": [f"port={avp_port}"],
-    })
+    }
+    extra = sets or {}
+    services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True,
+                     sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}})
     haptics = next(i for i, s in enumerate(services) if s.name == "haptics-driver")
     specs = [
         *services[:haptics], *boards, *services[haptics:],  # the gloves' serial links exist before the driver opens them
@@ -290,10 +292,10 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of teleoperation (default 20)")
     parser.add_argument("--out", type=Path, default=Path("recordings"), help="where the episode is written")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    parser.add_argument("--robot-set", action="append", default=[], metavar="KEY=VALUE",
-                        help="a robot-driver setting, e.g. control_hz=500")
+    parser.add_argument("--set-for", action="append", default=[], metavar="SERVICE:KEY=VALUE",
+                        help="a setting for one service, e.g. robot-driver:control_hz=500")
     args = parser.parse_args(argv)
-    summary = run(args.script, args.duration, args.out, quiet=args.json, robot_sets=tuple(args.robot_set))
+    summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for))
     if args.json:
         print(json.dumps(summary, default=str))
     else:

@@ -36,10 +36,21 @@ class ProcessSpec:
     #: A helper that reads commands on stdin (it gets a pipe that stays open) and whose stdout is
     #: not for the operator (discarded), such as the emulated glove board.
     helper: bool = False
+    #: Niceness added at start (see ``NICE``): > 0 yields the CPU to the control path.
+    nice: int = 0
 
     @classmethod
     def bunny(cls, name: str, *args: str) -> ProcessSpec:
-        return cls(name, (sys.executable, "-m", "bunny_services.cli", name, *args))
+        return cls(name, (sys.executable, "-m", "bunny_services.cli", name, *args), nice=NICE.get(name, 0))
+
+
+#: Scheduling: the control path (router, pose-bridge, hand-retarget, arm-control, robot-driver,
+#: haptics-driver) runs at normal priority; what only has to keep up on average yields to it.
+#: On a small machine a busy recorder otherwise adds milliseconds to every command's way to the
+#: robot. The emulated glove boards stand in for microcontrollers of their own: they yield too.
+#: The simulated Vision Pro keeps normal priority, so that it delivers the app's full rate.
+#: Raising niceness needs no privileges.
+NICE: dict[str, int] = {"recorder": 5, "glove": 10}
 
 
 @dataclass(frozen=True)
@@ -137,6 +148,13 @@ class Supervisor:
         child.proc = subprocess.Popen(child.spec.command, env=self._env,
                                       stdin=subprocess.PIPE if helper else None,
                                       stdout=subprocess.DEVNULL if helper else None)
+        if child.spec.nice:
+            # at once, before the child's interpreter starts threads (Linux niceness is per thread,
+            # inherited by the threads it creates)
+            try:
+                os.setpriority(os.PRIO_PROCESS, child.proc.pid, os.getpriority(os.PRIO_PROCESS, 0) + child.spec.nice)
+            except OSError as exc:
+                log.warning("cannot renice %s: %s", child.spec.name, exc)
         child.started_at, child.restart_at = time.monotonic(), None
         log.info("started %s (pid %d)", child.spec.name, child.proc.pid,
                  extra=fields(service=child.spec.name, pid=child.proc.pid))
@@ -155,12 +173,13 @@ def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, 
     return specs
 
 
-def _parse_sets(items: Sequence[str]) -> dict[str, list[str]]:
+def parse_sets(items: Sequence[str]) -> dict[str, list[str]]:
+    """``SERVICE:KEY=VALUE`` items (``--set-for``) by service."""
     sets: dict[str, list[str]] = {}
     for item in items:
         name, sep, kv = item.partition(":")
         if not sep or "=" not in kv:
-            raise SystemExit(f"bunny up: --set-for wants SERVICE:KEY=VALUE, got {item!r}")
+            raise SystemExit(f"--set-for wants SERVICE:KEY=VALUE, got {item!r}")
         sets.setdefault(name, []).append(kv)
     return sets
 
@@ -181,7 +200,7 @@ def cli(argv: list[str] | None = None) -> int:
     setup_logging("info", args.log_format)
     names = args.only.split(",") if args.only else list(STACK)
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
-    sup = Supervisor(stack(args.endpoint, names, router=not args.no_router, sets=_parse_sets(args.set_for)))
+    sup = Supervisor(stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for)))
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -295,7 +295,7 @@ def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, mo
     monkeypatch.setattr(solver_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
     over = {"terms": {"collision": False, "environment": False, "singularity": False}}
     fast = ArmController("left", fast_config(**over))
-    cfg = ArmControlConfig.model_validate({**over, "solver": {"codegen": True, "cache_dir": str(tmp_path)}})
+    cfg = ArmControlConfig.model_validate({**over, "solver": {"codegen": True, "background_build": False, "cache_dir": str(tmp_path)}})
     compiled = ArmController("left", cfg)
     from bunny_services.arm_control import controller as ctl_mod
     ctl_mod._SOLVERS.clear()  # a new process would look up the disk cache again: no rebuild
@@ -320,7 +320,8 @@ def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_
     monkeypatch.setattr(solver_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
     over = {"terms": {"collision": False, "environment": False, "singularity": True}}  # small: ~1 s of gcc
     plain = ArmController("left", ArmControlConfig.model_validate({**over, "solver": {"kind": "ipopt", "codegen": False}}))
-    cfg = ArmControlConfig.model_validate({**over, "solver": {"kind": "ipopt", "codegen": True, "cache_dir": str(tmp_path)}})
+    cfg = ArmControlConfig.model_validate({**over, "solver": {"kind": "ipopt", "codegen": True, "background_build": False,
+                                                               "cache_dir": str(tmp_path)}})
     compiled = ArmController("left", cfg)
     assert compiled.solver.compiled and not plain.solver.compiled
     ctl_mod._SOLVERS.clear()  # a new process looks the library up on disk: no rebuild
@@ -342,6 +343,27 @@ def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_
     for _ in range(30):  # v_max·dt limits a tick's step: a few more ticks to reach the last target
         q_b = compiled.step(q_b, T, dt_s=DT).q_rad
     assert np.linalg.norm(plain.models.fine.T_world_ee(q_b)[:3, 3] - T[:3, 3]) < 1e-3  # it tracks
+
+
+def test_a_solver_missing_from_the_cache_runs_uncompiled_until_its_background_build_swaps_it_in(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from bunny_services.arm_control import controller as ctl_mod
+
+    over = {"terms": {"collision": False, "environment": False, "singularity": True}}  # small: seconds of gcc
+    cfg = ArmControlConfig.model_validate({**over, "solver": {"codegen": True, "cache_dir": str(tmp_path)}})
+    ctl_mod._SOLVERS.clear()
+    ctl = ArmController("left", cfg)
+    assert not ctl.solver.compiled and ctl.solver.builder is not None  # started at once, uncompiled
+    T = ctl.models.fine.T_world_ee(Q_HOME)
+    T[:3, 3] += [0.002, 0.0, 0.0]
+    before = ctl.step(Q_HOME, T, dt_s=DT)  # it serves while the build runs
+    ctl.solver.builder.join(300)
+    assert ctl.solver.compiled and list(tmp_path.glob("*/solver.so"))
+    after = ctl.step(Q_HOME, T, dt_s=DT)
+    assert np.abs(before.q_rad - after.q_rad).max() < 1e-6
+    ctl_mod._SOLVERS.clear()
+    again = ArmController("left", cfg)  # the next start finds it in the cache: compiled at once
+    assert again.solver.compiled and again.solver.builder is None
+    ctl_mod._SOLVERS.clear()
 
 
 def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]

@@ -11,7 +11,9 @@ from mcap.reader import make_reader
 
 
 def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_path: Path) -> None:
+    # uncompiled arm solvers: no minutes of gcc (a fresh CI machine's first build) inside a timed test
     out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "8",
+                          "--set-for", "arm-control:solver.codegen=false",
                           "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=240)
     assert out.stdout.strip(), out.stderr[-3000:]
     s = json.loads(out.stdout.strip().splitlines()[-1])

@@ -39,11 +39,6 @@ def supervised():  # type: ignore[no-untyped-def]
     specs = stack(endpoint, ["router", "robot-driver", "monitor"], router=True, sets={})
     sup = Supervisor(specs, RestartPolicy(initial_s=0.2, max_s=1.0))
     sup.start()
-    bus = Bus.open(BusConfig(connect=[endpoint], open_timeout_s=10), "test")
-    states: list[float] = []
-    bus.subscribe(keys.joint_state("left"), JointState, lambda r: states.append(time.monotonic()))
-    alive: set[str] = set()
-    bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else alive.discard(k.split("/")[2]))
     stop_polling = threading.Event()
 
     def poll() -> None:
@@ -51,14 +46,22 @@ def supervised():  # type: ignore[no-untyped-def]
             sup.poll()
 
     poller = threading.Thread(target=poll, daemon=True)
-    poller.start()
-    try:
+    bus = None
+    try:  # whatever fails from here on, the supervised processes are stopped (never left behind)
+        bus = Bus.open(BusConfig(connect=[endpoint], open_timeout_s=30), "test")  # the router's own start-up
+        states: list[float] = []
+        bus.subscribe(keys.joint_state("left"), JointState, lambda r: states.append(time.monotonic()))
+        alive: set[str] = set()
+        bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else alive.discard(k.split("/")[2]))
+        poller.start()
         wait_for(lambda: {"router", "robot-driver", "monitor"} <= alive and len(states) > 10, 60)
         yield sup, states, alive
     finally:
         stop_polling.set()
-        poller.join()
-        bus.close()
+        if poller.is_alive():
+            poller.join()
+        if bus is not None:
+            bus.close()
         codes = sup.stop()
         assert all(c == 0 for c in codes.values()), codes  # every service stopped cleanly on SIGTERM
 

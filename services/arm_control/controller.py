@@ -101,7 +101,7 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolve
         prob = build_problem(models.fine, models.coarse, spec)
         _SOLVERS[key] = NlpSolver(prob, **opts, codegen=solver.codegen,
                                   cache_dir=Path(solver.cache_dir) if solver.cache_dir else None,
-                                  key=spec.key(models.coarse.model, extra))
+                                  key=spec.key(models.coarse.model, extra), background=solver.background_build)
     return _SOLVERS[key], spec
 
 

@@ -76,11 +76,13 @@ class NlpSolver:
     ``codegen``: gauss_newton generates the whole SQP solver to C; ipopt generates the NLP
     callbacks (cost, gradient, constraint Jacobian, Gauss-Newton or exact Hessian) to C and runs
     IPOPT itself from the wheel on the compiled library. Without a C compiler both fall back to
-    the SX virtual machine (``self.compiled`` says which one runs).
+    the SX virtual machine (``self.compiled`` says which one runs). ``background``: a library not
+    yet in the cache is built in a thread while the uncompiled solver runs, and replaces it when
+    ready (a fresh install starts at once; the next start is compiled from the first tick).
     """
 
     def __init__(self, problem: Problem, *, kind: str, max_iter: int, tol: float,
-                 codegen: bool, cache_dir: Path | None, key: str) -> None:
+                 codegen: bool, cache_dir: Path | None, key: str, background: bool = False) -> None:
         if kind == "gauss_newton" and not problem.least_squares:
             raise ValueError("gauss_newton needs the least-squares forms (ik_form=squared, collision_form=hinge)")
         self.kind = kind
@@ -99,12 +101,8 @@ class NlpSolver:
                     "nlp_hess_l", [problem.x, problem.p, lam_f, lam_g], [ca.triu(lam_f * problem.H_gn)],
                     ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
             self._solver = ca.nlpsol("arm_ipopt", "ipopt", nlp, sx_opts)
-            if codegen:
-                lib = compile_cached(self._solver, key, cache, _ipopt_callbacks_source)
-                if lib is not None:
-                    # nlpsol on a library: IPOPT looks its callbacks up by name (nlp_f, nlp_hess_l, …)
-                    self._solver = ca.nlpsol("arm_ipopt_c", "ipopt", str(lib), opts)
-                    self.compiled = True
+            self._ipopt_opts = opts
+            source = _ipopt_callbacks_source
         elif kind == "gauss_newton":
             opts = {"hess_lag": gn_hess, "qpsol": "qrqp", "max_iter": max_iter, "tol_pr": tol,
                     "tol_du": tol, "print_header": False, "print_iteration": False,
@@ -112,30 +110,54 @@ class NlpSolver:
                     "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
                                       "error_on_fail": False}}
             self._solver = ca.nlpsol("arm_gn", "sqpmethod", nlp, opts)
-            if codegen:
-                lib = compile_cached(self._solver, key, cache, _solver_source)
-                if lib is not None:
-                    self._compiled = CFunction(self._solver, lib)
-                    self.compiled = True
+            source = _solver_source
         else:
             raise ValueError(f"unknown solver kind {kind!r} (gauss_newton, ipopt)")
-        self.codegen = self.compiled
         self._f = ca.Function("cost", [problem.x, problem.p], [problem.f])
         self._lam_x: np.ndarray | None = None
+        self.builder: threading.Thread | None = None
+        if codegen:
+            if background and not (cache / key / "solver.so").exists() and _compiler() is not None:
+                self.builder = threading.Thread(target=self._build_in_background, args=(key, cache, source), daemon=True,
+                                                name=f"build-{self._solver.name()}")
+                self.builder.start()
+            else:
+                self._use(compile_cached(self._solver, key, cache, source))
+
+    def _use(self, lib: Path | None) -> None:
+        """Switch to the compiled library (None: stay uncompiled)."""
+        if lib is None:
+            return
+        if self.kind == "ipopt":
+            # nlpsol on a library: IPOPT looks its callbacks up by name (nlp_f, nlp_hess_l, …)
+            self._solver = ca.nlpsol("arm_ipopt_c", "ipopt", str(lib), self._ipopt_opts)
+        else:
+            self._compiled = CFunction(self._solver, lib)
+        self.compiled = True
+
+    def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, str], None]) -> None:
+        t0 = time.monotonic()
+        try:
+            self._use(compile_cached(self._solver, key, cache, source))
+        except Exception:  # the uncompiled solver keeps running: slower, not less safe
+            log.exception("building %s in the background failed: it stays uncompiled", self._solver.name())
+            return
+        log.info("%s: switched to the compiled solver (built in %.0f s)", self._solver.name(), time.monotonic() - t0)
 
     def solve(self, q0: np.ndarray, lbx: np.ndarray, ubx: np.ndarray, p: np.ndarray) -> SolveOutput:
         t0 = time.perf_counter()
-        if self._compiled is not None:
-            x, f, *_ = self._compiled(q0, p, lbx, ubx)
+        compiled, solver = self._compiled, self._solver  # (a background build may swap them)
+        if compiled is not None:
+            x, f, *_ = compiled(q0, p, lbx, ubx)
             solve_s = time.perf_counter() - t0
             q = x.ravel()
             return SolveOutput(q, -1, bool(np.all(np.isfinite(q))), solve_s, float(f[0, 0]))
         args = {"x0": q0, "p": p, "lbx": lbx, "ubx": ubx}
         if self.kind == "ipopt" and self._lam_x is not None:
             args["lam_x0"] = self._lam_x
-        out = self._solver(**args)
+        out = solver(**args)
         solve_s = time.perf_counter() - t0
-        stats = self._solver.stats()
+        stats = solver.stats()
         q = np.asarray(out["x"]).ravel()
         if self.kind == "ipopt":
             lam = np.asarray(out["lam_x"]).ravel()
