@@ -135,10 +135,13 @@ class Measure:
             d_other = np.sqrt(np.maximum(d2, 0.0)) - rm[:, None] - other_fine[None, :, 3]
             other_m = float(d_other.min())
             active += np.count_nonzero(d_other < act_m)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = np.asarray(R), np.asarray(p).ravel()
         return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())),
-                           int(active), np.asarray(J), T)
+                           int(active), np.asarray(J), _pose(p, R))
+
+    def T_world_ee(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) ee pose at ``q`` (the same kinematics, without the distances)."""
+        _, _, _, p, R = self._geometry(q)
+        return _pose(p, R)
 
     def spheres(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r at ``q``."""
@@ -146,3 +149,9 @@ class Measure:
         return np.asarray(fine).T, np.asarray(coarse).T
 
 
+
+
+def _pose(p: object, R: object) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.asarray(R), np.asarray(p).ravel()
+    return T

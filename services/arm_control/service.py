@@ -120,7 +120,7 @@ class ArmControl(Service[ArmControlConfig]):
         if any(self.q_cmd[s] is None for s in SIDES):
             self.counters.inc("hold/no_joint_state")
             return
-        ee = {s: self.controllers[s].models.fine.T_world_ee(self.q_cmd[s]) for s in SIDES}
+        ee = {s: self.controllers[s].measure.T_world_ee(self.q_cmd[s]) for s in SIDES}
         wrists = {s: (getattr(frame, s).T_world_wrist if getattr(frame, s).tracked else None) for s in SIDES}
         with self._lock:
             out = self.teleop.update(now, wrists, ee)

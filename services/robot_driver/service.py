@@ -108,7 +108,7 @@ class RobotDriver(Service[RobotDriverConfig]):
                 now_s = time.monotonic()
                 woken = loop.woken  # early, for a command: apply it; states wait for the tick
                 with self._lock:
-                    new_command = self._take_commands(now_s)
+                    new_command = self._take_commands(now_s)  # which side/part got a new command
                     if woken and not new_command:
                         continue  # nothing new was accepted (a duplicate or a rejection)
                     dt_s = 1.0 / cfg.control_hz if last_s is None else now_s - last_s
@@ -121,7 +121,7 @@ class RobotDriver(Service[RobotDriverConfig]):
                 # A newly applied command goes out at once (its stamp is when it reached the
                 # motors); otherwise the applied targets go out with the joint states.
                 if publish_state or new_command:
-                    self._publish_applied(applied, time.time_ns())
+                    self._publish_applied(applied, time.time_ns(), None if publish_state else new_command)
                 if woken:
                     continue
                 if states is not None:
@@ -132,9 +132,9 @@ class RobotDriver(Service[RobotDriverConfig]):
         finally:
             self._emergency_stop("service stopping")
 
-    def _take_commands(self, now_s: float) -> bool:
-        """Feed new commands to the safety layer; True if any was accepted."""
-        accepted = False
+    def _take_commands(self, now_s: float) -> set[str]:
+        """Feed new commands to the safety layer; the ``side/part`` keys of those accepted."""
+        accepted: set[str] = set()
         for side in self.sides:
             for part, latest, guard in (("arm", self._arm_in[side], self.safety.sides[side].arm),
                                         ("hand", self._hand_in[side], self.safety.sides[side].hand)):
@@ -151,7 +151,7 @@ class RobotDriver(Service[RobotDriverConfig]):
                     self._rejected(key, reason)
                 else:
                     self._source_seq[key] = msg.source_seq
-                    accepted = True
+                    accepted.add(key)
         return accepted
 
     def _rejected(self, key: str, reason: str) -> None:
@@ -161,14 +161,17 @@ class RobotDriver(Service[RobotDriverConfig]):
         if ok and reason != "estopped":
             self.log.warning("command rejected: %s (%s), %d more suppressed", key, reason, suppressed)
 
-    def _publish_applied(self, applied: Measured, stamp_ns: int) -> None:
+    def _publish_applied(self, applied: Measured, stamp_ns: int, only: set[str] | None = None) -> None:
+        """The applied targets of every side and part, or ``only`` of those (``side/part`` keys)."""
         for side in self.sides:
             arm_q, hand_q = applied[side]
-            self._pub_arm[side].put(ArmJointCommand(side=side, stamp_ns=stamp_ns, q_rad=arm_q,
-                                                    source_seq=self._source_seq.get(f"{side}/arm", -1)))
-            self._pub_hand[side].put(HandJointCommand(side=side, stamp_ns=stamp_ns, q_active_rad=hand_q,
-                                                      q_full_rad=hand_full_from_active(hand_q),
-                                                      source_seq=self._source_seq.get(f"{side}/hand", -1)))
+            if only is None or f"{side}/arm" in only:
+                self._pub_arm[side].put(ArmJointCommand(side=side, stamp_ns=stamp_ns, q_rad=arm_q,
+                                                        source_seq=self._source_seq.get(f"{side}/arm", -1)))
+            if only is None or f"{side}/hand" in only:
+                self._pub_hand[side].put(HandJointCommand(side=side, stamp_ns=stamp_ns, q_active_rad=hand_q,
+                                                          q_full_rad=hand_full_from_active(hand_q),
+                                                          source_seq=self._source_seq.get(f"{side}/hand", -1)))
 
     def _publish(self, states: dict[Side, SideState], state: bool, touch: bool) -> None:
         stamp_ns = time.time_ns()
