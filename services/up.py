@@ -36,21 +36,19 @@ class ProcessSpec:
     #: A helper that reads commands on stdin (it gets a pipe that stays open) and whose stdout is
     #: not for the operator (discarded), such as the emulated glove board.
     helper: bool = False
-    #: Niceness added at start (see ``NICE``): > 0 yields the CPU to the control path.
+    #: Niceness added at start (see ``NICE``): > 0 yields the CPU to the services.
     nice: int = 0
 
     @classmethod
     def bunny(cls, name: str, *args: str) -> ProcessSpec:
-        return cls(name, (sys.executable, "-m", "bunny_services.cli", name, *args), nice=NICE.get(name, 0))
+        return cls(name, (sys.executable, "-m", "bunny_services.cli", name, *args))
 
 
-#: Scheduling: the control path (router, pose-bridge, hand-retarget, arm-control, robot-driver,
-#: haptics-driver) runs at normal priority; what only has to keep up on average yields to it.
-#: On a small machine a busy recorder otherwise adds milliseconds to every command's way to the
-#: robot. The emulated glove boards stand in for microcontrollers of their own: they yield too.
-#: The simulated Vision Pro keeps normal priority, so that it delivers the app's full rate.
+#: Scheduling: stand-ins for hardware that has its own processor in reality (the emulated glove
+#: boards: an AVR each) yield the CPU to the services. The recorder does not: niced, it fell
+#: seconds behind on a loaded 2-core machine (a backlog to drain at stop, lost on a kill).
 #: Raising niceness needs no privileges.
-NICE: dict[str, int] = {"recorder": 5, "glove": 10}
+NICE: dict[str, int] = {"glove": 10}
 
 
 @dataclass(frozen=True)
