@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from bunny.robots import ARM_JOINT_NAMES, build_mjcf, scene_names
+from bunny.robots import ARM_JOINT_NAMES, R_HANDBASE_EE, build_mjcf, scene_names
 from bunny_services.robot_driver import scene
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.drivers.base import SideTargets
@@ -162,6 +162,49 @@ def test_a_scripted_grasp_of_the_box_gives_touch_on_the_fingers_that_touch_it_on
     assert sim.read_state()["left"].fsr_counts.max() == 0  # the other hand touches nothing
 
 
+def test_the_plush_toy_is_light_soft_and_a_side_grasp_lifts_it_and_holds_it_while_carried(sim: MujocoSim) -> None:
+    """The pick-place operator's grasp, without the pipeline: the palm beside the toy's body,
+    the thumb swung out behind it; fingers and thumb close together; lift 15 cm, carry 25 cm."""
+    m, d = sim.model, sim.data
+    toy_geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body("toy").id and m.geom_contype[g]]
+    assert 0.05 <= m.body("toy").mass[0] <= 0.15  # a small plush, not a feather
+    assert all(m.geom_solref[g][0] >= 0.01 and m.geom_condim[g] >= 4 for g in toy_geoms)  # soft, torsion
+    p_toy = np.array([0.6, -0.25, scene.TOY.half_height_m])
+    sim.reset(None, scene.full_layout({"toy": (p_toy, np.array([np.cos(0.35), 0, 0, np.sin(0.35)]))}))
+    # ee: palm facing +y, fingers forward; the ee frame is the hand base turned by R_HANDBASE_EE
+    R_ee = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    R_base = R_ee @ np.array(R_HANDBASE_EE).T
+    grasp = p_toy + np.array([-0.112, -(scene.TOY.body_radius_m + 0.017), 0.08 - p_toy[2]])
+    home = np.array(sim.sim.home_q_rad)
+    left = SideTargets(home, np.zeros(6))
+    thumb_out = np.array([0.1, 0.1, 0.1, 0.0, 0.0, -1.73])  # fingers open, thumb out of the palm
+    grip = np.array([1.0, 0.95, 1.0, 1.14, 0.76, -1.74])  # what hand-retarget makes of the operator's grip
+
+    def go(p: np.ndarray, hand_from: np.ndarray, hand_to: np.ndarray, duration_s: float, q: np.ndarray) -> np.ndarray:
+        q1 = solve_ik(m, "right", q, "right_base", p, R_base)
+        for a in np.linspace(0, 1, round(duration_s / 0.02)):
+            a = a * a * (3 - 2 * a)
+            sim.apply({"right": SideTargets(q + a * (q1 - q), hand_from + a * (hand_to - hand_from)), "left": left})
+            sim.advance(0.02)
+        return q1
+
+    q = home
+    for offset in ([-0.02, -0.09, 0.06], [-0.02, -0.09, 0], [0, 0, 0]):  # beside it, down, slide in sideways
+        q = go(grasp + np.array(offset), thumb_out, thumb_out, 1.0, q)
+    sim.advance(0.3)
+    assert np.linalg.norm(d.body("toy").xpos - p_toy) < 0.01  # the approach did not knock it
+    q = go(grasp, thumb_out, grip, 1.0, q)
+    q = go(grasp + np.array([0, 0, 0.15]), grip, grip, 1.5, q)
+    q = go(grasp + np.array([-0.1, 0.25, 0.15]), grip, grip, 3.0, q)
+    sim.advance(0.5)
+    toy = d.body("toy").xpos
+    ee = d.body("right_base").xpos
+    assert toy[2] > p_toy[2] + 0.12, toy  # lifted and still up after the carry
+    assert np.linalg.norm(toy - (ee - (grasp - p_toy))) < 0.05  # in the hand (closing moves it ~3 cm), no slip
+    assert {"right_base", "right_thumb_L2"} <= contacts_of(sim, "toy")  # held between palm, thumb, fingers
+    assert any(f"right_{f}_L2" in contacts_of(sim, "toy") for f in ("index", "middle", "ring", "pinky"))
+
+
 def test_touch_zones_reach_past_the_distal_capsule_surface_once() -> None:
     spec = mujoco.MjSpec.from_string(build_mjcf("bimanual"))
     first = scene.fit_touch_zones(spec)
@@ -230,9 +273,10 @@ def test_reset_places_objects_from_the_seed_on_the_table(sim: MujocoSim) -> None
 
 def test_a_layout_places_the_objects_it_names_and_parks_the_others_off_the_table(sim: MujocoSim) -> None:
     q_yaw = np.array([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])
-    sim.reset(seed=None, layout=scene.full_layout({"toy": (np.array([0.5, -0.2, 0.045]), 1.05 * q_yaw)}))
+    on_table = [0.5, -0.2, scene.TOY.half_height_m]
+    sim.reset(seed=None, layout=scene.full_layout({"toy": (np.array(on_table), 1.05 * q_yaw)}))
     sim.advance(0.3)
-    assert np.linalg.norm(sim.data.body("toy").xpos - [0.5, -0.2, 0.045]) < 0.005
+    assert np.linalg.norm(sim.data.body("toy").xpos - on_table) < 0.005  # it stands on its flat bottom
     assert np.allclose(sim.data.body("toy").xquat, q_yaw, atol=1e-3)  # normalised
     for name in ("box", "cup", "bin", "carton"):
         assert sim.data.body(name).xpos[2] < -0.5, name  # on the floor behind the robots

@@ -11,11 +11,18 @@ import numpy as np
 from mcap.reader import make_reader
 
 from bunny.frames import world_wrist_from_avp_anchor
+from bunny.human_hand import THUMB
 from bunny.messages import SIDES
 from bunny_services.pose_bridge.scripts import PALM_DOWN
-from bunny_services.robot_driver.scene import BIN_HALF_M, OBJECTS, full_layout
-from bunny_services.tasks.operator import REST, ScriptedOperator, World
-from bunny_services.tasks.suite import TASKS, TOY_GRASP_M
+from bunny_services.robot_driver.scene import BIN_HALF_M, OBJECTS, TOY, full_layout
+from bunny_services.tasks.operator import R_PALM_IN, REST, ScriptedOperator, World
+from bunny_services.tasks.suite import (
+    CUP_HALF_HEIGHT_M,
+    HOLD_BIN_M,
+    TASKS,
+    TOY_GRASP_M,
+    TOY_HALF_HEIGHT_M,
+)
 
 HOME_EE = {"left": np.array([0.30, 0.40, 0.50]), "right": np.array([0.30, -0.40, 0.50])}
 
@@ -79,19 +86,67 @@ def test_the_operator_moves_a_robot_that_follows_it_through_every_step_to_each_g
     assert errors and min(errors) < 0.01  # it got the hand to the grasp pose (sway and tremor aside)
 
 
+def test_the_hand_comes_down_beside_the_toy_and_slides_in_sideways_palm_in_with_the_thumb_out() -> None:
+    """The side grasp's approach: the operator turns palm in high above, comes down beside the toy
+    (its fingers and swung-out thumb clear of the body) and only then slides in; the thumb is out of
+    the palm before the fingers close, and the grasp closes fingers and bends the thumb together."""
+    layout = TASKS["pick-place"].layout_for(0)
+    toy = layout["toy"][0]
+    w = _world(0.0, {s: _pose(HOME_EE[s]) for s in SIDES}, layout)
+    steps = {s.name: s for s in TASKS["pick-place"].steps()}
+    goals = {n: steps[n].goals(w)["right"] for n in ("reach", "descend", "approach", "grasp")}
+    for g in goals.values():
+        assert np.allclose(g.R, R_PALM_IN["right"])
+    top = toy[2] + TOY_HALF_HEIGHT_M
+    assert goals["reach"].p_m[2] - 0.05 > top  # the palm's lower edge above the head while it turns
+    aside = goals["descend"].p_m - goals["approach"].p_m
+    assert abs(aside[2]) < 1e-9 and aside[1] < -0.08  # down beside it, then in sideways at grasp height
+    # the swung-out thumb reaches ~8.4 cm out of the palm: from the descend point it ends short of the toy
+    assert goals["descend"].p_m[1] + 0.084 < toy[1] - TOY.body_radius_m
+    assert np.allclose(goals["approach"].p_m, toy + TOY_GRASP_M)
+    for n in ("reach", "descend", "approach"):  # fingers open, thumb abducted out of the palm
+        assert np.all(goals[n].fingers[1:] < 0.05) and goals[n].fingers[THUMB, 1] > np.radians(80), n
+    grip = goals["grasp"].fingers
+    assert np.all(grip[1:, 0] > np.radians(30)) and grip[THUMB, 0] > np.radians(45)  # fingers and thumb close
+
+
 def test_toy_in_bin_needs_the_toy_inside_resting_and_let_go() -> None:
     task = TASKS["pick-place"]
     layout = task.layout_for(0)
     bin_p = layout["bin"][0]
     far_ee = {s: _pose(HOME_EE[s]) for s in SIDES}
-    inside = {**layout, "toy": (bin_p + np.array([0.0, 0.0, 0.055]), layout["toy"][1])}
+    inside = {**layout, "toy": (bin_p + np.array([0.0, 0.0, 0.01 + TOY_HALF_HEIGHT_M]), layout["toy"][1])}
     start = _world(0.0, far_ee, layout)
     assert task.success(_world(1.0, far_ee, inside), start)
-    outside = {**layout, "toy": (bin_p + np.array([BIN_HALF_M + 0.05, 0.0, 0.045]), layout["toy"][1])}
+    outside = {**layout, "toy": (bin_p + np.array([BIN_HALF_M + 0.05, 0.0, TOY_HALF_HEIGHT_M]), layout["toy"][1])}
     assert not task.success(_world(1.0, far_ee, outside), start)
     held_ee = {**far_ee, "right": _pose(inside["toy"][0] + TOY_GRASP_M)}
     assert not task.success(_world(1.0, held_ee, inside), start)  # still in the hand
     assert not task.success(start, start)
+
+
+def test_pour_needs_the_cup_tipped_with_its_mouth_over_the_held_bin() -> None:
+    task = TASKS["pour"]
+    layout = task.layout_for(0)
+    bin_p = layout["bin"][0]
+    start_ee = {s: _pose(HOME_EE[s]) for s in SIDES}
+    start = _world(0.0, start_ee, layout)
+    held = {**start_ee, "left": _pose(bin_p + HOLD_BIN_M)}
+
+    def world(mouth: np.ndarray, tilt_rad: float, ee: dict, bin_shift=(0.0, 0.0, 0.0)) -> World:
+        """The cup tipped ``tilt_rad`` towards +y (its body z axis along its axis), mouth at ``mouth``."""
+        R = np.array([[1.0, 0, 0], [0, np.cos(tilt_rad), -np.sin(tilt_rad)], [0, np.sin(tilt_rad), np.cos(tilt_rad)]]).T
+        lay = {**layout, "bin": (bin_p + np.array(bin_shift), layout["bin"][1])}
+        w = _world(1.0, ee, lay)
+        w.bodies["cup"] = _pose(mouth - CUP_HALF_HEIGHT_M * R[:, 2], R)
+        return w
+
+    over = bin_p + np.array([0.0, 0.0, 0.11])
+    assert task.success(world(over, np.radians(120), held), start)
+    assert not task.success(world(over, np.radians(60), held), start)  # not tipped out
+    assert not task.success(world(over + np.array([0, 0.15, 0]), np.radians(120), held), start)  # beside the bin
+    assert not task.success(world(over, np.radians(120), start_ee), start)  # nobody holds the bin
+    assert not task.success(world(over, np.radians(120), held, (0.05, 0, 0)), start)  # the bin slid away
 
 
 def test_bunny_eval_runs_one_trial_through_the_pipeline_and_records_it(tmp_path: Path) -> None:

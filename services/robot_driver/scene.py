@@ -1,9 +1,9 @@
 """The simulated workcell: the generated bimanual robots plus graspable objects and cameras.
 
 Pure MuJoCo (no bus). The robot part comes from :func:`bunny.robots.build_mjcf` unchanged; this
-module adds, with ``mujoco.MjSpec``: a box, a cup (cylinder), a soft toy (a small "bunny" of
-ellipsoids with soft contacts), each on a free joint, and the two cameras of the paper (front,
-top). Object geoms use contype = conaffinity = 1, so they collide with the robot geoms
+module adds, with ``mujoco.MjSpec``: a box, a cup (cylinder), a soft toy (a slim plush "bunny":
+a cylinder body, a sphere head, visual ears; soft contacts, :data:`TOY`), a bin, a carton, each
+on a free joint, and the two cameras of the paper (front, top). Object geoms use contype = conaffinity = 1, so they collide with the robot geoms
 (contype 2, conaffinity 1), the table and each other.
 """
 
@@ -28,10 +28,51 @@ class ObjectSpec:
     half_height_m: float
 
 
+@dataclass(frozen=True)
+class ToySpec:
+    """The plush toy: a cylinder body on a flat bottom and a sphere head (ears are visual only).
+
+    Positions are in the toy's body frame, whose origin is ``half_height_m`` above its bottom.
+    Its contacts are those of a plush: soft (``solref`` 20 ms time constant, ``solimp`` reaching
+    full stiffness over 5 mm of penetration: fingers sink in), with torsional friction (``condim``
+    4: the patch a soft body presses resists turning about its normal). Mass: a small plush.
+    """
+
+    body_radius_m: float = 0.02  # 4 cm thick: what the Ability hand's fingers close around against the palm
+    body_half_m: float = 0.05  # 10 cm body: the hand grips it below the head at its lowest reachable height
+    head_radius_m: float = 0.022
+    body_mass_kg: float = 0.05  # 65 g in all: a small plush
+    head_mass_kg: float = 0.015
+    condim: int = 4
+    friction: tuple[float, float, float] = (1.0, 0.01, 0.001)
+    solref: tuple[float, float] = (0.02, 1.0)
+    solimp: tuple[float, float, float, float, float] = (0.8, 0.95, 0.005, 0.5, 2)
+
+    #: The head sits on the body, sunk into it by a quarter of its radius.
+    HEAD_SINK = 0.25
+
+    @property
+    def half_height_m(self) -> float:
+        """Half the toy's height, bottom to the top of its head: the origin's height above its bottom."""
+        return (2 * self.body_half_m + (2 - self.HEAD_SINK) * self.head_radius_m) / 2
+
+    @property
+    def body_z_m(self) -> float:
+        return self.body_half_m - self.half_height_m
+
+    @property
+    def head_z_m(self) -> float:
+        return 2 * self.body_half_m + (1 - self.HEAD_SINK) * self.head_radius_m - self.half_height_m
+
+
+TOY = ToySpec()
+
+CUP_RADIUS_M, CUP_HALF_HEIGHT_M = 0.022, 0.065
+
 OBJECTS: tuple[ObjectSpec, ...] = (
     ObjectSpec("box", (0.45, -0.25), 0.025),
-    ObjectSpec("cup", (0.50, 0.25), 0.05),
-    ObjectSpec("toy", (0.60, 0.0), 0.045),
+    ObjectSpec("cup", (0.50, 0.25), CUP_HALF_HEIGHT_M),
+    ObjectSpec("toy", (0.60, 0.0), TOY.half_height_m),
     ObjectSpec("bin", (0.72, 0.20), 0.0),
     ObjectSpec("carton", (0.85, -0.1), 0.06),
 )
@@ -49,19 +90,23 @@ def _add_object_geoms(body: mujoco.MjsBody, name: str) -> None:
     if name == "box":  # a 5 cm cube, 100 g
         body.add_geom(name="box", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, 0.025],
                       mass=0.1, rgba=[0.85, 0.2, 0.2, 1], **common)
-    elif name == "cup":  # 6 cm diameter, 10 cm tall, 80 g
-        body.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.03, 0.05, 0],
-                      mass=0.08, rgba=[0.2, 0.45, 0.85, 1], **common)
-    elif name == "toy":  # a sitting plush bunny, 4 cm thick (a hand's power grasp): soft, damped contacts
-        soft = {**common, "solref": [0.02, 1.0], "solimp": [0.8, 0.95, 0.005, 0.5, 2]}
+    elif name == "cup":  # a tall slim cup, 4.4 cm diameter, 13 cm tall, 70 g (the side grasp closes on it)
+        body.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[CUP_RADIUS_M, CUP_HALF_HEIGHT_M, 0],
+                      mass=0.07, rgba=[0.2, 0.45, 0.85, 1], **common)
+    elif name == "toy":  # a sitting plush bunny: a soft body the hand can wrap, a head, floppy ears
+        t = TOY
+        soft = {**common, "condim": t.condim, "friction": list(t.friction), "solref": list(t.solref),
+                "solimp": list(t.solimp)}
         pink = [0.95, 0.7, 0.8, 1]
-        body.add_geom(name="toy_body", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.02, 0.03, 0],
-                      pos=[0, 0, -0.015], mass=0.03, rgba=pink, **soft)  # sits on a flat bottom
-        body.add_geom(name="toy_head", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02, 0, 0],
-                      pos=[0.004, 0, 0.03], mass=0.01, rgba=pink, **soft)
-        for i, y in enumerate((-0.01, 0.01)):  # the ears are floppy: they show, they do not collide
-            body.add_geom(name=f"toy_ear{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.005, 0.015, 0],
-                          pos=[0.0, y, 0.06], mass=0.002, rgba=pink, contype=0, conaffinity=0)
+        # the body centre is the body frame's origin lifted so it sits on a flat bottom
+        body.add_geom(name="toy_body", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[t.body_radius_m, t.body_half_m, 0],
+                      pos=[0, 0, t.body_z_m], mass=t.body_mass_kg, rgba=pink, **soft)
+        body.add_geom(name="toy_head", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[t.head_radius_m, 0, 0],
+                      pos=[0.004, 0, t.head_z_m], mass=t.head_mass_kg, rgba=pink, **soft)
+        for i, y in enumerate((-0.4 * t.head_radius_m, 0.4 * t.head_radius_m)):  # floppy: they show, never collide
+            body.add_geom(name=f"toy_ear{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.006, 0.02, 0],
+                          pos=[0.0, y, t.head_z_m + t.head_radius_m + 0.015], mass=0.002, rgba=pink,
+                          contype=0, conaffinity=0)
     elif name == "carton":  # a light 14 x 24 x 12 cm box: lifted by squeezing it between both hands
         body.add_geom(name="carton", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(CARTON_HALF_M), mass=0.15,
                       rgba=[0.8, 0.65, 0.4, 1], **common)

@@ -69,6 +69,7 @@ SYSTEMS: dict[str, dict[str, tuple[str, ...]]] = {
 }
 SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "recorder", "pose-bridge")
 ENGAGE_WAIT_S = 2.2  # arm-control engages after the hands held still 1 s
+RECORDER_TIMEOUT_S = 60.0  # episode start/stop requests
 
 
 @dataclass
@@ -232,7 +233,7 @@ class Pipeline:
         self._request(keys.rpc("recorder", "episode"),
                       EpisodeRequest(action="start", task=task.name, operator=f"scripted ({self.system})",
                                      notes=f"seed {seed}", init_mode=task.init_mode),  # type: ignore[arg-type]
-                      EpisodeStatus)
+                      EpisodeStatus, timeout_s=RECORDER_TIMEOUT_S)
         counts0 = self.trace.safety_counts()
         self.trace.reset()
         t0 = time.monotonic()
@@ -256,8 +257,10 @@ class Pipeline:
         success = success_t is not None and (not task.at_end or since is not None)
         if not success:
             success_t = None
+        # (the recorder closes the episode file first: on a loaded machine that can take longer
+        # than a command's usual timeout)
         status = self._request(keys.rpc("recorder", "episode"), EpisodeRequest(action="stop", success=success),
-                               EpisodeStatus)
+                               EpisodeStatus, timeout_s=RECORDER_TIMEOUT_S)
         time.sleep(1.1)  # one more stats period: counters up to the end of the trial
         with self.trace.lock:
             q = {s: list(v) for s, v in self.trace.q.items()}

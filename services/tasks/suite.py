@@ -14,19 +14,40 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bunny.human_hand import open_hand
+from bunny.human_hand import THUMB, open_hand
 from bunny.messages import Side
-from bunny_services.robot_driver.scene import BIN_FLOOR_M, BIN_HALF_M, BIN_WALL_M, CARTON_HALF_M
+from bunny_services.robot_driver.scene import (
+    BIN_FLOOR_M,
+    BIN_HALF_M,
+    BIN_WALL_M,
+    CARTON_HALF_M,
+    CUP_HALF_HEIGHT_M,
+    CUP_RADIUS_M,
+    TOY,
+)
 
 from .operator import R_PALM_DOWN, R_PALM_IN, Goal, Step, World, open_thumb_out, power_grasp
 
 Layout = dict[str, tuple[np.ndarray, np.ndarray]]  # name -> (position (3,), quaternion wxyz (4,))
 SUCCESS_HOLD_S = 0.5
 
-#: The right ee relative to the toy for a grasp from above (palm down, fingers forward): the toy
-#: sits under the finger roots, between the curling fingers and the thumb swung out of the palm.
-TOY_GRASP_M = np.array([-0.135, 0.0, 0.062])
-TOY_HALF_HEIGHT_M = 0.045
+#: The right ee relative to the toy for a side grasp (palm facing the toy from the right, fingers
+#: forward, as one picks up a bottle): the body stands 3 mm off the palm face just past the finger
+#: roots, the ee at its lowest reachable height (8 cm: arm-control keeps the palm's lower edge off
+#: the table). The thumb, swung out of the palm beforehand, stands just behind the body; closing,
+#: the fingers wrap the body from its far side while the thumb bends onto it from behind.
+TOY_HALF_HEIGHT_M = TOY.half_height_m
+TOY_GRASP_EE_Z_M = 0.08
+
+
+def side_grasp_m(radius_m: float, half_height_m: float) -> np.ndarray:
+    """The right ee relative to an upright cylinder's centre (on the table) for the side grasp."""
+    return np.array([-0.112, -(radius_m + 0.017), TOY_GRASP_EE_Z_M - half_height_m])
+
+
+TOY_GRASP_M = side_grasp_m(TOY.body_radius_m, TOY_HALF_HEIGHT_M)
+#: Where the open hand waits before sliding in sideways: beside the toy, the thumb behind it.
+TOY_APPROACH_M = np.array([-0.02, -0.09, 0.0])
 #: Palm-face offset from the ee origin along the palm normal, and the palm's half length.
 PALM_FACE_M, PALM_HALF_LENGTH_M = 0.012, 0.05
 
@@ -73,21 +94,36 @@ def _right(p: np.ndarray, R: np.ndarray, fingers: np.ndarray) -> dict[Side, Goal
     return {"right": Goal(p, R, fingers)}
 
 
-def _pick_steps() -> list[Step]:
-    """Reach over the toy, descend, grasp, lift (right arm)."""
-    def at_toy(dz: float, fingers: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
-        return lambda w: _right(w.pos("toy") + TOY_GRASP_M + [0, 0, dz], R_PALM_DOWN, fingers)
+def _pick_steps(name: str = "toy", grasp_m: np.ndarray = TOY_GRASP_M) -> list[Step]:
+    """Reach beside the object, slide the open hand in sideways, grasp, lift (right arm, palm in)."""
+    R = R_PALM_IN["right"]
+
+    def at_toy(offset_m: np.ndarray, fingers: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
+        return lambda w: _right(w.pos(name) + grasp_m + offset_m, R, fingers)
 
     return [
-        Step("reach", at_toy(0.10, open_thumb_out()), move_s=3.0, tol_m=0.01, timeout_s=4.0),
-        Step("descend", at_toy(0.0, open_thumb_out()), move_s=1.5, tol_m=0.005, hold_s=0.3, timeout_s=4.0),
-        Step("grasp", at_toy(0.0, GRIP), move_s=1.2, tol_m=None, hold_s=0.3),
-        Step("lift", from_hand("right", [0, 0, 0.15], GRIP), move_s=1.5, tol_m=0.03),
+        # (high enough that the hand turning palm in and the thumb swinging out clear the toy)
+        Step("reach", at_toy(TOY_APPROACH_M + np.array([0.0, 0.0, 0.12]), open_thumb_out()), move_s=3.0,
+             tol_m=0.015, timeout_s=4.0),
+        Step("descend", at_toy(TOY_APPROACH_M, open_thumb_out()), move_s=1.5, tol_m=0.01, timeout_s=3.0),
+        Step("approach", at_toy(np.zeros(3), open_thumb_out()), move_s=1.5, tol_m=0.006, hold_s=0.3,
+             timeout_s=4.0),
+        Step("grasp", at_toy(np.zeros(3), GRIP), move_s=1.0, tol_m=None, hold_s=0.4),
+        Step("lift", from_hand("right", [0, 0, 0.15], GRIP, R), move_s=1.5, tol_m=0.03),
     ]
 
 
-#: Finger closure of the grasp: the fingers stop on the toy, the rest is squeeze.
-GRIP = power_grasp(0.7)
+def _grip() -> np.ndarray:
+    """The side grasp's hand: fingers half closed (they stop on the toy, the rest is squeeze), the
+    thumb still out of the palm, bent onto the toy (the retargeted thumb flexes 0.75 rad: only a
+    thumb across the palm and little abducted gives the Ability thumb's flexor that much)."""
+    a = power_grasp(0.5)
+    a[THUMB] = np.radians([60.0, 20.0, 0.0, 0.0])
+    return a
+
+
+#: Finger closure of the grasp.
+GRIP = _grip()
 
 
 def from_hand(side: Side, offset_m: list[float], fingers: np.ndarray,
@@ -104,21 +140,27 @@ def carry_toy_to(point: Callable[[World], np.ndarray], side: Side, fingers: np.n
 
 
 def _pick_place_steps() -> list[Step]:
+    R = R_PALM_IN["right"]
+
     def over_bin(toy_z: float) -> Callable[[World], np.ndarray]:
         return lambda w: w.pos("bin") + np.array([0.0, 0.0, toy_z])
 
     return [
         *_pick_steps(),
-        Step("carry", carry_toy_to(over_bin(BIN_WALL_M + 0.04 + TOY_HALF_HEIGHT_M), "right", GRIP),
+        Step("carry", carry_toy_to(over_bin(BIN_WALL_M + 0.04 + TOY_HALF_HEIGHT_M), "right", GRIP, R),
              move_s=5.0, tol_m=0.02),
-        Step("aim", carry_toy_to(over_bin(BIN_WALL_M + 0.03 + TOY_HALF_HEIGHT_M), "right", GRIP),
+        Step("aim", carry_toy_to(over_bin(BIN_WALL_M + 0.03 + TOY_HALF_HEIGHT_M), "right", GRIP, R),
              move_s=0.8, tol_m=0.015),
-        Step("put down", carry_toy_to(over_bin(BIN_FLOOR_M + 0.01 + TOY_HALF_HEIGHT_M), "right", GRIP),
+        Step("put down", carry_toy_to(over_bin(BIN_FLOOR_M + 0.01 + TOY_HALF_HEIGHT_M), "right", GRIP, R),
              move_s=1.0, tol_m=0.015),
-        Step("release", from_hand("right", [0, 0, 0], open_hand()), move_s=1.0, tol_m=None, hold_s=0.5),
-        # slide the open hand back off the toy before lifting it (it can stay wedged under the palm)
-        Step("slide off", from_hand("right", [-0.06, 0, 0.01], open_hand()), move_s=1.0, tol_m=None, hold_s=0.2),
-        Step("retreat", from_hand("right", [0, 0, 0.12], open_hand()), move_s=1.2, tol_m=None, hold_s=1.0),
+        # open the fingers and straighten the thumb (still out of the palm: swinging it back in
+        # bends it across the toy)
+        Step("release", from_hand("right", [0, 0, 0], open_thumb_out(), R), move_s=1.0, tol_m=None, hold_s=0.5),
+        # move the open palm sideways and back off the toy before lifting it (the thumb out behind
+        # it must not hook its head; the palm's edge rises over the bin wall)
+        Step("slide off", from_hand("right", [-0.05, -0.07, 0.02], open_thumb_out(), R), move_s=1.2, tol_m=None,
+             hold_s=0.2),
+        Step("retreat", from_hand("right", [0, 0, 0.12], open_hand(), R), move_s=1.2, tol_m=None, hold_s=1.0),
     ]
 
 
@@ -169,9 +211,14 @@ def _carton_lifted(w: World, start: World) -> bool:
 
 
 # ---------------------------------------------------------------------------- handover
-#: The left ee for catching the toy in an open palm (palm up, fingers forward), relative to the toy.
-R_PALM_UP_LEFT = np.column_stack([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
-HANDOVER_TOY_M = np.array([0.50, 0.0, 0.26])
+#: The left ee for catching the toy in an open palm: palm up, fingers pointing right (-y), so the
+#: left forearm comes from the left, clear of the right hand and wrist beside and behind the toy.
+R_PALM_UP_LEFT = np.column_stack([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+#: Where the right hand brings the toy: over the middle, high enough for the left arm under it.
+HANDOVER_TOY_M = np.array([0.50, 0.0, 0.30])
+#: The left palm's face this far under the toy's bottom; the ee this far to the left of the toy
+#: (the toy lands on the palm near the finger roots).
+HANDOVER_GAP_M, HANDOVER_LEFT_DY_M = 0.03, 0.075
 
 
 def _handover_layout(rng: np.random.Generator) -> Layout:
@@ -180,19 +227,25 @@ def _handover_layout(rng: np.random.Generator) -> Layout:
 
 
 def _handover_steps() -> list[Step]:
-    below = np.array([-PALM_HALF_LENGTH_M, 0.0, -(TOY_HALF_HEIGHT_M + 0.03 + PALM_FACE_M)])
-    cupped = power_grasp(0.35)
+    R = R_PALM_IN["right"]
+    below = np.array([0.0, HANDOVER_LEFT_DY_M, -(TOY_HALF_HEIGHT_M + HANDOVER_GAP_M + PALM_FACE_M)])
+    cupped, caught = power_grasp(0.3), power_grasp(0.55)
 
-    def left(dz: float) -> Callable[[World], dict[Side, Goal]]:
-        return lambda w: {"left": Goal(w.pos("toy") + below + [0, 0, dz], R_PALM_UP_LEFT, cupped)}
+    def left(dz: float, fingers: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
+        return lambda w: {"left": Goal(w.pos("toy") + below + [0, 0, dz], R_PALM_UP_LEFT, fingers)}
 
     return [
         *_pick_steps(),
-        Step("carry", carry_toy_to(lambda w: HANDOVER_TOY_M, "right", GRIP), move_s=5.0, tol_m=0.02),
-        Step("offer", left(-0.08), move_s=3.0, tol_m=0.025),
-        Step("under", left(0.0), move_s=1.5, tol_m=0.02, hold_s=0.3),
-        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out()), move_s=0.8, tol_m=None, hold_s=0.5),
-        Step("withdraw", from_hand("right", [0, 0, 0.08], open_thumb_out()), move_s=1.0, tol_m=None, hold_s=1.0),
+        Step("carry", carry_toy_to(lambda w: HANDOVER_TOY_M, "right", GRIP, R), move_s=5.0, tol_m=0.02),
+        Step("offer", left(-0.08, cupped), move_s=3.0, tol_m=0.025),
+        Step("under", left(0.0, cupped), move_s=1.5, tol_m=0.02, hold_s=0.3),
+        # the right hand opens with its thumb kept out of the palm (swinging it in would bend it
+        # across the toy and push it off the left palm)
+        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out(), R), move_s=0.8, tol_m=None, hold_s=0.5),
+        Step("withdraw", from_hand("right", [0, -0.06, 0.04], open_thumb_out(), R), move_s=1.0, tol_m=None,
+             hold_s=0.3),
+        Step("hold", lambda w: {"left": Goal(w.ee("left")[:3, 3], R_PALM_UP_LEFT, caught)}, move_s=0.8,
+             tol_m=None, hold_s=1.0),
     ]
 
 
@@ -203,6 +256,70 @@ def _toy_in_left_hand(w: World, start: World) -> bool:
     return bool(toy[2] > 0.12 and near_left and off_right)
 
 
+# ---------------------------------------------------------------------------- pour
+#: The cup (robot-driver scene): a tall slim cup the side grasp closes on like the toy's body.
+CUP_GRASP_M = side_grasp_m(CUP_RADIUS_M, CUP_HALF_HEIGHT_M)
+#: Pouring: the right hand turns about its fingers' axis (pronation) until the cup lies this far
+#: past horizontal, its mouth this high over the bin's centre, beside it until then.
+POUR_TILT_RAD, POUR_MOUTH_Z_M = math.radians(120.0), BIN_WALL_M + 0.06
+#: The left hand holds the bin: palm down on its far wall (+y), fingers forward.
+HOLD_BIN_M = np.array([-PALM_HALF_LENGTH_M, BIN_HALF_M, BIN_WALL_M + PALM_FACE_M + 0.01])
+
+
+def _pour_layout(rng: np.random.Generator) -> Layout:
+    return {
+        "cup": _on_table(0.62 + rng.uniform(-0.02, 0.02), -0.25 + rng.uniform(-0.02, 0.02), CUP_HALF_HEIGHT_M),
+        "bin": _on_table(0.50 + rng.uniform(-0.02, 0.02), 0.06 + rng.uniform(-0.02, 0.02), 0.0, rng.uniform(-0.2, 0.2)),
+    }
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _pour_goal(tilt_rad: float, mouth_dy_m: float, mouth_dz_m: float = 0.0) -> Callable[[World], dict[Side, Goal]]:
+    """The right hand turned ``tilt_rad`` about the world x axis (its fingers' axis) with the cup's
+    mouth, where the operator sees it in the hand now, ``mouth_dy_m`` beside the bin's centre and
+    ``mouth_dz_m`` over the pouring height."""
+    def goals(w: World) -> dict[Side, Goal]:
+        T_ee, T_cup = w.ee("right"), w.bodies["cup"]
+        mouth_w = T_cup[:3, 3] + CUP_HALF_HEIGHT_M * T_cup[:3, 2]
+        mouth_ee = T_ee[:3, :3].T @ (mouth_w - T_ee[:3, 3])  # where the mouth sits in the hand
+        R = _rot_x(-tilt_rad) @ R_PALM_IN["right"]
+        target = w.pos("bin") + np.array([0.0, mouth_dy_m, POUR_MOUTH_Z_M + mouth_dz_m])
+        return {"right": Goal(target - R @ mouth_ee, R, GRIP)}
+    return goals
+
+
+def _pour_steps() -> list[Step]:
+    def hold_bin(dz: float) -> Callable[[World], dict[Side, Goal]]:
+        return lambda w: {"left": Goal(w.pos("bin") + HOLD_BIN_M + [0, 0, dz], R_PALM_DOWN, open_hand())}
+
+    return [
+        Step("hold over", hold_bin(0.08), move_s=3.0, tol_m=0.02),
+        Step("hold", hold_bin(0.0), move_s=1.5, tol_m=None, hold_s=0.3),
+        *_pick_steps("cup", CUP_GRASP_M),
+        # beside the bin, the cup's bottom over the wall
+        Step("carry", _pour_goal(0.0, -0.12, 0.16), move_s=5.0, tol_m=0.02),
+        Step("pour", _pour_goal(POUR_TILT_RAD, 0.0), move_s=2.5, tol_m=0.03, hold_s=1.5),
+        Step("upright", _pour_goal(0.0, -0.12, 0.16), move_s=2.0, tol_m=None, hold_s=0.3),
+    ]
+
+
+def _poured(w: World, start: World) -> bool:
+    """The cup tipped past horizontal with its mouth over the inside of the bin, the bin still
+    where it was (held) and the left hand on it."""
+    T_cup, T_bin = w.bodies["cup"], w.bodies["bin"]
+    mouth = T_cup[:3, 3] + CUP_HALF_HEIGHT_M * T_cup[:3, 2]
+    p = T_bin[:3, :3].T @ (mouth - T_bin[:3, 3])
+    over = abs(p[0]) < BIN_HALF_M - 0.01 and abs(p[1]) < BIN_HALF_M - 0.01 and p[2] > BIN_WALL_M
+    tipped = _tilt_rad(T_cup) > math.radians(95)
+    bin_still = np.linalg.norm(w.pos("bin") - start.pos("bin")) < 0.03
+    held = np.linalg.norm(w.ee("left")[:3, 3] - (w.pos("bin") + HOLD_BIN_M)) < 0.05
+    return bool(over and tipped and bin_still and held and w.pos("cup")[2] > BIN_WALL_M)
+
+
 TASKS: dict[str, Task] = {t.name: t for t in (
     Task("pick-place", "right hand: grasp the toy, put it in the bin", "align_separately",
          _pick_place_layout, _pick_place_steps, _toy_in_bin),
@@ -210,4 +327,6 @@ TASKS: dict[str, Task] = {t.name: t for t in (
          _lift_layout, _lift_steps, _carton_lifted, at_end=False),
     Task("handover", "right hand: grasp the toy, lift it over the middle, drop it into the left palm",
          "align_separately", _handover_layout, _handover_steps, _toy_in_left_hand),
+    Task("pour", "left hand holds the bin; right hand: grasp the cup, tip it out over the bin", "align_separately",
+         _pour_layout, _pour_steps, _poured, at_end=False, time_limit_s=55.0),
 )}
