@@ -113,7 +113,7 @@ class Measure:
                 hash_model(h, m)
             lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir())
             if lib is not None:
-                return cls(models, CFunction(geometry, lib), True)
+                return cls(models, CFunction.load(geometry, lib), True)
         return cls(models, geometry, False)
 
     def __call__(self, q: np.ndarray, other_fine: np.ndarray | None, act_m: float, act_env_m: float) -> Measurement:
@@ -147,8 +147,6 @@ class Measure:
         """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r at ``q``."""
         fine, coarse, *_ = self._geometry(q)
         return np.asarray(fine).T, np.asarray(coarse).T
-
-
 
 
 def _pose(p: object, R: object) -> np.ndarray:

@@ -132,7 +132,7 @@ class NlpSolver:
             # nlpsol on a library: IPOPT looks its callbacks up by name (nlp_f, nlp_hess_l, …)
             self._solver = ca.nlpsol("arm_ipopt_c", "ipopt", str(lib), self._ipopt_opts)
         else:
-            self._compiled = CFunction(self._solver, lib)
+            self._compiled = CFunction.load(self._solver, lib)
         self.compiled = True
 
     def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, str], None]) -> None:
@@ -209,7 +209,7 @@ class CFunction:
     (~10 µs an output: more than a small kinematics function computes). Here the generated
     entry point reads and writes numpy memory directly. Dense inputs and outputs only
     (``ca.densify`` them when building). Inputs not passed keep the function's defaults. Calls
-    are serialised by a lock; results are copies.
+    are serialised by a lock; results are copies. Get one with :meth:`load`.
     """
 
     def __init__(self, fn: ca.Function, lib: Path) -> None:
@@ -228,6 +228,13 @@ class CFunction:
         sizes = [ctypes.c_longlong() for _ in range(4)]  # casadi_int: long long in generated code
         if work(*map(ctypes.byref, sizes)) != 0:
             raise SolverBuildError(f"{name}_work failed")
+        # Generated solvers keep their state in static memory slots (one, by default) of the
+        # library, which is loaded once per path and process: hence one CFunction per library
+        # (:meth:`load`), holding its slot.
+        getattr(self._lib, f"{name}_incref")()
+        mem = getattr(self._lib, f"{name}_checkout")()
+        if mem < 0:
+            raise SolverBuildError(f"{name}: no free memory slot in {lib}")
         sz_arg, sz_res, sz_iw, sz_w = (max(1, v.value) for v in sizes)
         self._ins = [np.full((fn.size1_in(i), fn.size2_in(i)), fn.default_in(i), order="F") for i in range(fn.n_in())]
         self._outs = [np.zeros((fn.size1_out(i), fn.size2_out(i)), order="F") for i in range(fn.n_out())]
@@ -238,9 +245,18 @@ class CFunction:
         self._res = ptrs(*[a.ctypes.data for a in self._outs])
         self._eval.restype = ctypes.c_int
         self._eval.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
-        self._call_args = (self._arg, self._res, self._iw.ctypes.data, self._w.ctypes.data, 0)
+        self._call_args = (self._arg, self._res, self._iw.ctypes.data, self._w.ctypes.data, mem)
         self._name = name
         self._lock = threading.Lock()
+
+    @classmethod
+    def load(cls, fn: ca.Function, lib: Path) -> CFunction:
+        """The process's one CFunction for ``fn`` in ``lib``."""
+        key = (str(Path(lib).resolve()), fn.name())
+        with _LOADED_LOCK:
+            if key not in _LOADED:
+                _LOADED[key] = cls(fn, lib)
+            return _LOADED[key]
 
     def __call__(self, *inputs: np.ndarray | float) -> list[np.ndarray]:
         if len(inputs) > len(self._ins):
@@ -251,6 +267,10 @@ class CFunction:
             if self._eval(*self._call_args) != 0:
                 raise RuntimeError(f"{self._name} failed")
             return [o.copy() for o in self._outs]
+
+
+_LOADED: dict[tuple[str, str], CFunction] = {}
+_LOADED_LOCK = threading.Lock()
 
 
 def _compiler() -> str | None:
