@@ -68,7 +68,6 @@ class RateLoop:
                         wake.clear()
                         self.woken = True
                         return not stop.is_set()
-        self.woken = False
         if stop.is_set():
             return False
         tick = time.monotonic_ns()

@@ -382,6 +382,22 @@ def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None
     assert st.solve is not None and st.solve.success and st.pos_err_m < 1e-4
 
 
+def test_the_dls_baseline_steps_towards_the_target_within_its_bounds_and_measures_its_checks() -> None:
+    ctl = ArmController("left", ArmControlConfig.model_validate({"solver": {"kind": "dls", "codegen": False}}))
+    T = ctl.models.fine.T_world_ee(Q_HOME)
+    T[:3, 3] += [0.03, -0.02, 0.02]
+    q, errors = Q_HOME.copy(), []
+    for _ in range(40):
+        lo, hi = ctl.bounds(q, DT, False)
+        st = ctl.step(q, T, dt_s=DT)
+        assert np.all(st.q_rad >= lo - 1e-12) and np.all(st.q_rad <= hi + 1e-12)
+        assert st.pos_err_m == pytest.approx(np.linalg.norm(ctl.models.fine.T_world_ee(st.q_rad)[:3, 3] - T[:3, 3]))
+        assert st.checks == ctl.checks(st.q_rad, None)[0]
+        q = st.q_rad
+        errors.append(st.pos_err_m)
+    assert errors[-1] < 1e-3 < errors[0]
+
+
 @pytest.mark.parametrize("codegen", [True, False])
 def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen: bool, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from bunny_services.arm_control.checks import Measure, reference_measure
@@ -404,6 +420,8 @@ def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen
                 assert a == b or abs(a - b) < 1e-9
             assert got.active == want.active
             assert np.abs(got.J - want.J).max() < 1e-12 and np.abs(got.T_world_ee - want.T_world_ee).max() < 1e-12
+            J, T = measure.ee(q)
+            assert np.abs(J - want.J).max() < 1e-12 and np.abs(T - want.T_world_ee).max() < 1e-12
             actives.append(want.active)
     assert min(actives) < max(actives)  # the samples include configurations near contact and far from it
 

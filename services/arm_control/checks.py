@@ -138,10 +138,13 @@ class Measure:
         return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())),
                            int(active), np.asarray(J), _pose(p, R))
 
+    def ee(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J (6, 7), T_world_ee (4, 4)) at ``q``: the same kinematics, without the distances."""
+        _, _, J, p, R = self._geometry(q)
+        return np.array(J), _pose(p, R)  # (a copy: callers may scale J)
+
     def T_world_ee(self, q: np.ndarray) -> np.ndarray:
-        """(4, 4) ee pose at ``q`` (the same kinematics, without the distances)."""
-        _, _, _, p, R = self._geometry(q)
-        return _pose(p, R)
+        return self.ee(q)[1]
 
     def spheres(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r at ``q``."""

@@ -148,7 +148,6 @@ class ArmController:
         self.side = side
         self.config = config
         self.models = arm_models(side)
-        self.other_models = arm_models("right" if side == "left" else "left")
         self.dls = config.solver.kind == "dls"
         if not self.dls:
             self.solver, self.spec = get_solver(side, config.terms, config.solver)
@@ -220,8 +219,7 @@ class ArmController:
         sin_active = bool(self.config.terms.singularity and c_prev.sigma_min < s.s_low)
         scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
                    "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
-                   "sin_active": float(sin_active), "d_act_m": s.margin_m + s.activation_m,
-                   "d_act_env_m": s.env_margin_m + s.env_activation_m,
+                   "sin_active": float(sin_active), "d_act_m": self._act_m, "d_act_env_m": self._act_env_m,
                    "lambda_sin": s.manipulability_lambda, "paper_pos": w.paper_pos_per_m,
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
         p = pack_params(q_prev=q_prev, T_target=T, scalars=scalars,
@@ -256,20 +254,17 @@ class ArmController:
         its checks are measured, never acted on."""
         t0 = time.perf_counter()
         sc = self.config.solver
-        kin = self.models.fine
-        T_now = kin.T_world_ee(q_prev)
+        J, T_now = self.measure.ee(q_prev)
         R_err = T[:3, :3] @ T_now[:3, :3].T  # world-frame rotation still to go
         angle = rotation_angle(R_err)
         axis = np.array([R_err[2, 1] - R_err[1, 2], R_err[0, 2] - R_err[2, 0], R_err[1, 0] - R_err[0, 1]])
         n = np.linalg.norm(axis)
         w = axis / n * angle if n > 1e-9 else np.zeros(3)
         e = np.r_[T[:3, 3] - T_now[:3, 3], sc.dls_rot_weight_m * w]
-        J = kin.jac(q_prev).copy()
         J[3:] *= sc.dls_rot_weight_m
         dq = J.T @ np.linalg.solve(J @ J.T + sc.dls_damping**2 * np.eye(6), e)
         q_cmd = np.clip(q_prev + dq, lo, hi)
-        c, active = self.checks(q_cmd, other_fine)
-        T_cmd = kin.T_world_ee(q_cmd)
+        c, active, T_cmd = self._checks(q_cmd, other_fine)
         out = SolveOutput(q_cmd, 1, True, time.perf_counter() - t0, float(e @ e))
         return ArmStep(q_cmd, out, c, 1.0, False, active, float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3])),
                        rotation_angle(T[:3, :3].T @ T_cmd[:3, :3]))
