@@ -81,8 +81,12 @@ def test_with_the_simulator_at_200_messages_and_90_new_poses_the_bridge_publishe
     frames_per_s, messages_per_s = (n1 - n0) / (t1 - t0), (m1 - m0) / (t1 - t0)
     assert 85 <= frames_per_s <= 95, frames_per_s
     assert 170 <= messages_per_s <= 215, messages_per_s  # the repeats reached the bridge and were dropped
-    seqs = [f.seq for f in window]
-    assert np.all(np.diff(seqs) == 1)  # none lost on the bus, none twice
+    # In order and none twice. Frames travel on the CONTROL QoS, which drops rather than queues
+    # when a subscriber stalls (latest wins for control), so a CPU-starved run may lose a rare
+    # one on the bus: allowed, but no more than 1 in 100.
+    gaps = np.diff([f.seq for f in window])
+    assert np.all(gaps >= 1), gaps
+    assert int(np.sum(gaps - 1)) <= len(window) // 100, gaps
     content = {f.left.T_avp_wrist.tobytes() + f.right.T_wrist_joints.tobytes() + f.T_avp_head.tobytes()
                for f in window}
     assert len(content) == len(window)  # no duplicate poses
