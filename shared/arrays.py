@@ -40,13 +40,14 @@ PREVALIDATED_CONTEXT = "bunny_prevalidated"
 class ArraySpec:
     """Dtype and shape contract of one array field.
 
-    ``shape`` entries are exact lengths or ``None`` (any length); ``bounds`` optionally
+    ``shape`` entries are exact lengths, tuples of the lengths allowed (``(25, 27)``) or ``None``
+    (any length); ``bounds`` optionally
     restricts values to ``[low, high]`` (for integer counts such as 12-bit FSR readings);
     ``homogeneous`` requires the last row of every trailing 4x4 block to be ``0 0 0 1``.
     """
 
     dtype: str
-    shape: tuple[int | None, ...]
+    shape: tuple[int | tuple[int, ...] | None, ...]
     allow_nonfinite: bool = False
     bounds: tuple[float, float] | None = None
     homogeneous: bool = False
@@ -58,14 +59,17 @@ class ArraySpec:
     _itemsize: int = field(init=False, repr=False, compare=False)
     _fixed_of: Any = field(init=False, repr=False, compare=False, default=None)
     _fixed_values: Any = field(init=False, repr=False, compare=False, default=None)
+    _choice_axes: tuple[tuple[int, frozenset[int]], ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # Precomputed once: validation runs on every received message.
         object.__setattr__(self, "np_dtype", np.dtype(self.dtype).newbyteorder("<"))
-        fixed = None if None in self.shape else [int(n) for n in self.shape]
+        fixed = [int(n) for n in self.shape] if all(type(n) is int for n in self.shape) else None
         object.__setattr__(self, "_fixed_shape", fixed)
         object.__setattr__(self, "_dtype_str", self.np_dtype.str)
-        axes = tuple((i, n) for i, n in enumerate(self.shape) if n is not None)
+        axes = tuple((i, n) for i, n in enumerate(self.shape) if type(n) is int)
+        choices = tuple((i, frozenset(n)) for i, n in enumerate(self.shape) if isinstance(n, tuple))
+        object.__setattr__(self, "_choice_axes", choices)
         object.__setattr__(self, "_fixed_axes", axes)
         # itemgetter: the fixed axes of a shape in one C call (a generator costs ~0.5 µs).
         if axes:
@@ -94,13 +98,13 @@ class ArraySpec:
         self, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler
     ) -> JsonSchemaValue:
         shape_items: list[dict[str, Any]] = [
-            {"type": "integer", "minimum": 0} if n is None else {"const": n} for n in self.shape
+            {"type": "integer", "minimum": 0} if n is None else {"enum": list(n)} if isinstance(n, tuple)
+            else {"const": n} for n in self.shape
         ]
         return {
             "type": "object",
             "description": (
-                f"numpy array, dtype {self.np_dtype.str}, shape "
-                f"({', '.join('N' if n is None else str(n) for n in self.shape)})"
+                f"numpy array, dtype {self.np_dtype.str}, shape {_shape_str(self.shape)}"
                 + ("" if self.allow_nonfinite else ", finite values")
                 + (f", values in [{self.bounds[0]}, {self.bounds[1]}]" if self.bounds else "")
                 + "; data is the raw little-endian C-order bytes"
@@ -193,7 +197,7 @@ class ArraySpec:
     def _check_shape(self, shape: tuple[int, ...] | list[int]) -> None:
         if len(shape) != len(self.shape) or (
             self._fixed_axes and self._fixed_of(shape) != self._fixed_values  # type: ignore[misc]
-        ):
+        ) or any(shape[i] not in allowed for i, allowed in self._choice_axes):
             raise PydanticCustomError(
                 "array_shape", "shape must be {expected}, got {got}",
                 {"expected": _shape_str(self.shape), "got": _shape_str(shape)},
@@ -269,23 +273,28 @@ class WireBatch:
                 datas.append(data)
         except Exception:  # a structural problem (or a shape numpy refuses): the field path decides
             return None
+        return arrays if self.values_ok(arrays, datas) else None
+
+    def values_ok(self, arrays: list[np.ndarray], datas: list[bytes]) -> bool:
+        """The value checks (finite, homogeneous, bounds) of arrays already built from ``datas``
+        (one per spec, structure checked)."""
         joined: dict[tuple[int, ...], bytes] = {}  # the poses are often all the finite arrays
         for dtype, ix in self._finite:
             buf = joined[ix] = _join(datas, ix)
             # tobytes + find: ``.all()`` alone costs more than isfinite on a few kB.
             if b"\0" in np.isfinite(np.frombuffer(buf, dtype)).tobytes():
-                return None
+                return False
         if self._poses:
             buf = joined.get(self._poses) or _join(datas, self._poses)
             # Pose arrays are whole C-order 4x4 blocks of 128 bytes, the last row their last 32;
             # compared as bytes, like the field check (so -0.0 fails there and here).
             last_rows = np.frombuffer(buf, _POSE_BYTES)["last_row"]
             if last_rows.tobytes() != _LAST_ROW_BYTES * len(last_rows):
-                return None
+                return False
         for i in self._bounded:
             if not self.specs[i]._in_bounds(arrays[i]):
-                return None
-        return arrays
+                return False
+        return True
 
 
 def _join(datas: list[bytes], ix: tuple[int, ...]) -> bytes:
@@ -319,5 +328,6 @@ _WIRE_DTYPE = {
 }
 
 
-def _shape_str(shape: tuple[int | None, ...]) -> str:
-    return "(" + ", ".join("N" if n is None else str(n) for n in shape) + ")"
+def _shape_str(shape: tuple[int | tuple[int, ...] | None, ...] | list[int]) -> str:
+    return "(" + ", ".join("N" if n is None else "|".join(map(str, n)) if isinstance(n, tuple) else str(n)
+                           for n in shape) + ")"

@@ -10,11 +10,13 @@ and the problem. Nothing else escapes :func:`decode`.
 Speed (a two-hand frame goes out at ~90 Hz and several services decode it): each message type
 gets plans compiled once from its models' field specs. The encoder plan writes the msgpack bytes
 from precomputed pieces (keys, array headers) instead of ``model_dump`` + ``packb``: the same
-bytes, since msgpack is compositional. The decoder plan validates all arrays of a message at once
-(:class:`bunny.arrays.WireBatch`) and lets pydantic validate the rest exactly as before, the
-arrays handed in already checked. Any value a plan does not expect, and any invalid payload,
-takes the reference path (``model_dump``; pydantic with per-field array validators), which
-therefore decides every error.
+bytes, since msgpack is compositional. The decoder plan of a message with arrays parses it with a
+msgspec decoder typed for its whole layout, which makes, in C and while parsing, every check
+pydantic (strict) and the array fields would make on its structure and scalars; the arrays'
+values are then checked at once (:class:`bunny.arrays.WireBatch`) and the models built from the
+checked values. Any value a plan does not expect, and any payload a plan does not accept, takes
+the reference path (``model_dump``; msgpack, then pydantic with per-field array validators),
+which therefore decides every error; tests hold the two paths to the same results.
 """
 
 from __future__ import annotations
@@ -23,9 +25,12 @@ import math
 import threading
 import types
 import typing
-from typing import Any, Literal, TypeVar, Union, get_args, get_origin
+from typing import Annotated, Any, Literal, TypeVar, Union, get_args, get_origin
 
+import annotated_types as at
 import msgpack
+import msgspec
+import msgspec.structs
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
@@ -83,6 +88,13 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
     want = expected.SCHEMA if expected is not None else "<any>"
     if len(data) > _MAX_PAYLOAD_BYTES:
         raise DecodeError(want, "<envelope>", f"payload of {len(data)} bytes exceeds the limit")
+    typed_cls = expected if expected is not None else _peek_schema(data)
+    if typed_cls is not None:
+        plan = _decoder(typed_cls)
+        if plan is not None and plan.typed is not None:
+            msg = plan.decode_typed(data)
+            if msg is not None:
+                return msg  # type: ignore[return-value]
     try:
         envelope = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
     except Exception as exc:  # msgpack raises many types for corrupt input
@@ -105,7 +117,7 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M] | None = None
         raise DecodeError(name, "<envelope>", f"body must be a map, got {type(body).__name__}")
     context: dict[str, Any] | None = None
     plan = _decoder(cls)
-    if plan is not None:
+    if plan is not None and plan.batch:
         try:
             context = plan.prevalidate(body)
         except Exception:  # defensive: the reference path below decides
@@ -138,13 +150,55 @@ _Tree = tuple[tuple[str, ...], tuple[tuple[str, "_Tree"], ...]]
 
 
 class _Decoder:
-    """Finds a message type's arrays in a received body and validates them as one batch."""
+    """Finds a message type's arrays in a received body and validates them as one batch.
 
-    def __init__(self, tree: _Tree, keys: tuple[str, ...], specs: tuple[ArraySpec, ...]) -> None:
+    Two paths, both ending in the message type's pydantic validator with the arrays handed in
+    already checked: :meth:`decode_typed` parses the payload with a msgspec decoder typed for
+    the whole envelope and every array map (the structural checks of
+    :meth:`ArraySpec._wire_parts`, in C, while parsing); :meth:`prevalidate` takes a body
+    msgpack already unpacked (``batch``: worth it from _MIN_BATCH arrays on).
+    """
+
+    def __init__(self, cls: type[BaseModel], tree: _Tree, keys: tuple[str, ...], specs: tuple[ArraySpec, ...],
+                 typed: tuple[msgspec.msgpack.Decoder[Any], _TypedTree] | None) -> None:
+        self._cls = cls
         self._tree = tree
         self._keys = keys  # of every array, in the order _collect finds them
         self._specs = specs
         self._batch = WireBatch(specs)
+        self.batch = len(specs) >= _MIN_BATCH
+        self.typed, self._typed_tree = typed if typed is not None else (None, None)
+
+    def decode_typed(self, data: bytes | bytearray | memoryview) -> BaseModel | None:
+        """The message, or None for anything the typed path does not accept (the reference path
+        then decodes it again and decides: it never accepts what the reference rejects)."""
+        try:
+            struct = self.typed.decode(data)[3]  # type: ignore[union-attr]
+            nodes: list[dict[str, Any]] = []
+            wires: list[Any] = []
+            models: list[tuple[Any, ...]] = []
+            _collect_typed(self._typed_tree, struct, nodes, wires, models, None, "")  # type: ignore[arg-type]
+            arrays: list[np.ndarray] = []
+            datas: list[bytes] = []
+            for spec, wire in zip(self._specs, wires, strict=True):
+                shape, raw = wire.shape, wire.data
+                # dtype, shape and (for a fixed shape) the byte count: checked while parsing
+                if spec._fixed_shape is None and len(raw) != spec._itemsize * math.prod(shape):
+                    return None
+                arrays.append(np.ndarray(shape, spec.np_dtype, raw))
+                datas.append(raw)
+            if not self._batch.values_ok(arrays, datas):
+                return None
+            for node, key, arr in zip(nodes, self._keys, arrays, strict=True):
+                node[key] = arr
+            msg = None
+            for cls, node, fields_set, parent, key in models:  # innermost first
+                msg = _new_model(cls, node, fields_set)
+                if parent is not None:
+                    parent[key] = msg
+            return msg
+        except Exception:  # msgspec's errors, anything: the reference path decides
+            return None
 
     def prevalidate(self, body: dict[str, Any]) -> dict[str, Any] | None:
         """Replace the wire maps in ``body`` by checked arrays; the context that accepts them.
@@ -178,6 +232,181 @@ def _collect(tree: _Tree, node: dict[str, Any], nodes: list[Any], wires: list[An
         if type(child) is not dict or not _collect(sub, child, nodes, wires):
             return False
     return True
+
+
+#: The typed decoder's view of a model: its class, its array keys, ((key, view) of each nested
+#: model with arrays), ((name, default) of each field that may be absent, left UNSET by msgspec).
+_TypedTree = tuple[type[BaseModel], tuple[str, ...], tuple[tuple[str, "_TypedTree"], ...], tuple[tuple[str, Any], ...]]
+
+
+def _collect_typed(tree: _TypedTree, struct: msgspec.Struct, nodes: list[Any], wires: list[Any],
+                   models: list[tuple[Any, ...]], parent: dict[str, Any] | None, key: str) -> None:
+    """Each model's field values from the typed decoder's structs. As _collect, appends the parent
+    and the wire struct of every array; appends (class, values, fields set, parent, key) of every
+    model, innermost first."""
+    cls, array_keys, model_keys, defaults = tree
+    node = msgspec.structs.asdict(struct)
+    fields_set = set(node)
+    for name, default in defaults:
+        if node[name] is msgspec.UNSET:  # absent: its default, and not in the fields set (as pydantic)
+            node[name] = default
+            fields_set.discard(name)
+    for array_key in array_keys:
+        nodes.append(node)
+        wires.append(node[array_key])
+    for model_key, sub in model_keys:
+        _collect_typed(sub, node[model_key], nodes, wires, models, node, model_key)
+    models.append((cls, node, fields_set, parent, key))
+
+
+_object_setattr = object.__setattr__
+
+
+def _new_model(cls: type[BaseModel], values: dict[str, Any], fields_set: set[str]) -> BaseModel:
+    """A model from values already validated, as pydantic's validator leaves it (the instance
+    state model_construct sets; _typed_plain_model admits only models with nothing more)."""
+    msg = cls.__new__(cls)
+    _object_setattr(msg, "__dict__", values)
+    _object_setattr(msg, "__pydantic_fields_set__", fields_set)
+    _object_setattr(msg, "__pydantic_extra__", None)
+    _object_setattr(msg, "__pydantic_private__", None)
+    return msg
+
+
+def _peek_schema(data: bytes | bytearray | memoryview) -> type[Message] | None:
+    """The message type a payload names, read from its first bytes if it starts as the encoder
+    writes it (array of 4, then a short string); None otherwise (the reference path decides)."""
+    if len(data) < 2 or data[0] != 0x94 or not 0xA0 <= data[1] <= 0xBF:
+        return None
+    try:
+        return REGISTRY.get(bytes(data[2:2 + data[1] - 0xA0]).decode())
+    except UnicodeDecodeError:
+        return None
+
+
+_wire_structs: dict[ArraySpec, type[msgspec.Struct]] = {}
+
+
+def _wire_struct(spec: ArraySpec) -> type[msgspec.Struct]:
+    """The wire map of ``spec`` as a msgspec type: exactly the keys dtype, shape, data; the dtype
+    string, the fixed axes and (for a fixed shape) the byte count as the spec requires."""
+    if spec not in _wire_structs:
+        axes = tuple(Annotated[int, msgspec.Meta(ge=0)] if n is None
+                     else Literal[n] if type(n) is int else Literal[tuple(n)] for n in spec.shape)  # type: ignore[valid-type]
+        data: Any = bytes
+        if spec._fixed_shape is not None:
+            n_bytes = spec._itemsize * math.prod(spec._fixed_shape)
+            data = Annotated[bytes, msgspec.Meta(min_length=n_bytes, max_length=n_bytes)]
+        _wire_structs[spec] = msgspec.defstruct(
+            "WireArray", [("dtype", Literal[spec._dtype_str]), ("shape", tuple[axes]), ("data", data)],  # type: ignore[valid-type]
+            forbid_unknown_fields=True)
+    return _wire_structs[spec]
+
+
+def _typed_body(cls: type[BaseModel], keys: list[str]) -> tuple[type[msgspec.Struct], _TypedTree] | None:
+    """``cls``'s body as a msgspec Struct that checks all pydantic would check, and its tree
+    (appending the array keys in _collect's order); None where it could not be exact.
+
+    Arrays and nested models must be required (the path has no defaults for them); scalars are
+    the few kinds whose strict pydantic rules msgspec applies alike (:func:`_scalar_wire_type`).
+    Unknown keys are refused, not skipped: msgspec would not check a skipped value (its UTF-8,
+    its map keys) as msgpack does, so such a payload (a newer minor version) takes the
+    reference path.
+    """
+    if not _typed_plain_model(cls):
+        return None
+    fields: list[tuple[Any, ...]] = []
+    array_keys: list[str] = []
+    nested: list[tuple[str, type[BaseModel]]] = []
+    defaults: list[tuple[str, Any]] = []
+    for name, info in cls.model_fields.items():
+        spec = _array_spec(info)
+        sub_cls = _nested_model(info)
+        if spec is not None or sub_cls is not None:
+            if not info.is_required() or (sub_cls is not None and not _mentions_array(sub_cls)):
+                return None
+            if spec is not None:
+                array_keys.append(name)
+                keys.append(name)
+                fields.append((name, _wire_struct(spec)))
+            else:
+                nested.append((name, sub_cls))  # type: ignore[arg-type]
+                fields.append((name, None))  # typed below, after this level's arrays (as _collect)
+            continue
+        tp = _scalar_wire_type(info)
+        if tp is None:
+            return None
+        if info.is_required():
+            fields.append((name, tp))
+        elif info.default_factory is None and type(info.default) in (int, bool, str, type(None)):
+            fields.append((name, tp, msgspec.UNSET))
+            defaults.append((name, info.default))
+        else:
+            return None
+    model_keys: list[tuple[str, _TypedTree]] = []
+    types: dict[str, Any] = {}
+    for name, sub_cls in nested:
+        sub = _typed_body(sub_cls, keys)
+        if sub is None:
+            return None
+        types[name], tree = sub
+        model_keys.append((name, tree))
+    fields = [(f[0], types[f[0]]) if f[1] is None else f for f in fields]
+    struct = msgspec.defstruct(f"{cls.__name__}Wire", fields, forbid_unknown_fields=True, kw_only=True)
+    return struct, (cls, tuple(array_keys), tuple(model_keys), tuple(defaults))
+
+
+_BOUNDS = {at.Ge: "ge", at.Gt: "gt", at.Le: "le", at.Lt: "lt"}
+
+
+def _scalar_wire_type(info: Any) -> Any:
+    """The msgspec type of a scalar field with the checks strict pydantic makes, or None.
+
+    Only kinds where both agree exactly: ``bool``; ``int`` (never a bool or a float) with
+    ge/gt/le/lt bounds; a ``Literal`` of strings. Anything else (floats: msgspec has no
+    allow_inf_nan; strings, unions, other constraints) keeps the message on the reference path.
+    """
+    tp, meta = info.annotation, info.metadata
+    if tp is bool and not meta:
+        return bool
+    if get_origin(tp) is Literal and all(type(a) is str for a in get_args(tp)) and not meta:
+        return tp
+    if tp is int:
+        bounds: dict[str, int] = {}
+        for m in meta:
+            kind = _BOUNDS.get(type(m))
+            if kind is None or type(getattr(m, kind)) is not int:
+                return None
+            value = getattr(m, kind)  # on ints, as closed bounds: msgspec takes only int64 ones
+            kind, value = {"gt": ("ge", value + 1), "lt": ("le", value - 1)}.get(kind, (kind, value))
+            if not -(2**63) <= value < 2**63:
+                return None
+            bounds[kind] = max(bounds.get(kind, value), value) if kind == "ge" else min(bounds.get(kind, value), value)
+        return Annotated[int, msgspec.Meta(**bounds)] if bounds else int
+    return None
+
+
+def _typed_plain_model(cls: type[BaseModel]) -> bool:
+    """Nothing in validation beyond the fields' own checks: no validators of any kind, no
+    post-init, no private attributes, extras ignored, no aliases."""
+    d = cls.__pydantic_decorators__
+    return (cls.model_config.get("extra", "ignore") == "ignore"
+            and not (d.validators or d.field_validators or d.root_validators or d.model_validators)
+            and cls.__pydantic_post_init__ is None and not cls.__private_attributes__
+            and not any(f.alias or f.validation_alias for f in cls.model_fields.values()))
+
+
+def _typed_decoder(cls: type[BaseModel], keys: tuple[str, ...]) -> tuple[msgspec.msgpack.Decoder[Any], _TypedTree] | None:
+    if not issubclass(cls, Message):
+        return None
+    typed_keys: list[str] = []
+    body = _typed_body(cls, typed_keys)
+    if body is None:
+        return None
+    if tuple(typed_keys) != keys:  # the arrays must line up with the batch's specs
+        raise AssertionError(f"{cls.__name__}: typed arrays {typed_keys} != {keys}")
+    struct, tree = body
+    return msgspec.msgpack.Decoder(tuple[Literal[cls.SCHEMA], Literal[cls.VERSION[0]], int, struct]), tree  # type: ignore[valid-type]
 
 
 _PLAIN, _ARRAY, _FIXED_ARRAY, _MODEL = "plain", "array", "fixed array", "model"
@@ -309,7 +538,12 @@ def _compile_decoder(cls: type[BaseModel]) -> _Decoder | None:
     keys: list[str] = []
     specs: list[ArraySpec] = []
     tree = _decoder_tree(cls, keys, specs)
-    return _Decoder(tree, tuple(keys), tuple(specs)) if tree is not None and len(specs) >= _MIN_BATCH else None
+    if tree is None or not specs:
+        return None
+    typed = _typed_decoder(cls, tuple(keys))
+    if typed is None and len(specs) < _MIN_BATCH:
+        return None
+    return _Decoder(cls, tree, tuple(keys), tuple(specs), typed)
 
 
 #: Scalar annotations whose values model_dump returns unchanged, by exact type.
@@ -344,7 +578,7 @@ def _compile_encoder(cls: type[BaseModel], packer: msgpack.Packer,
         spec = _array_spec(info)
         sub_cls = _nested_model(info)
         if spec is not None:
-            if None in spec.shape:
+            if spec._fixed_shape is None:
                 fields.append((name, _ARRAY, None))
             else:
                 fields.append((name, _FIXED_ARRAY, (spec, _fixed_array_header(spec, packer))))

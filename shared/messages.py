@@ -17,7 +17,7 @@ from __future__ import annotations
 from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from bunny.arrays import ArraySpec
 
@@ -33,7 +33,8 @@ Text = Annotated[str, Field(max_length=4096)]
 
 
 Pose = Annotated[np.ndarray, ArraySpec("float64", (4, 4), homogeneous=True)]
-PoseStack = Annotated[np.ndarray, ArraySpec("float64", (None, 4, 4), homogeneous=True)]
+#: The joint poses of one hand: a Vision Pro skeleton has 25 or 27 joints.
+Skeleton = Annotated[np.ndarray, ArraySpec("float64", ((25, 27), 4, 4), homogeneous=True)]
 Vector = Annotated[np.ndarray, ArraySpec("float64", (None,))]
 ArmVector = Annotated[np.ndarray, ArraySpec("float64", (7,))]
 
@@ -64,16 +65,9 @@ class HandPose(_Model):
         description="Operator wrist frame (x out of the palm, z wrist -> middle tip) in the robot world"
     )
     T_avp_wrist: Pose = Field(description="Wrist anchor in the visionOS world, as received")
-    T_wrist_joints: PoseStack = Field(
+    T_wrist_joints: Skeleton = Field(
         description="Joint poses relative to the wrist anchor as the stream delivers them (25 or 27)"
     )
-
-    @field_validator("T_wrist_joints")
-    @classmethod
-    def _joint_count(cls, T: np.ndarray) -> np.ndarray:
-        if T.shape[0] not in (25, 27):
-            raise ValueError(f"a skeleton has 25 or 27 joints, got {T.shape[0]}")
-        return T
 
 
 class HandTrackingFrame(Message):

@@ -14,13 +14,11 @@ from pydantic import BaseModel
 
 from bunny.arrays import ArraySpec
 
-# A skeleton has 25 or 27 joints; other free axes take small lengths.
-_FREE_AXIS = {"T_wrist_joints": st.sampled_from([25, 27])}
-
 
 def _array(spec: ArraySpec, name: str) -> st.SearchStrategy[np.ndarray]:
-    free = _FREE_AXIS.get(name, st.integers(0, 12))
-    shape = st.tuples(*(free if n is None else st.just(n) for n in spec.shape))
+    # Free axes take small lengths; an axis with a choice of lengths takes one of them.
+    shape = st.tuples(*(st.integers(0, 12) if n is None else st.sampled_from(n) if isinstance(n, tuple)
+                        else st.just(n) for n in spec.shape))
     dtype = spec.np_dtype
     if dtype.kind == "f":
         elements = st.floats(-1e6, 1e6, allow_nan=False, width=dtype.itemsize * 8)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import re
 
 import msgpack
 import numpy as np
@@ -87,7 +88,7 @@ def test_big_endian_arrays_are_sent_little_endian() -> None:
 
 def test_a_25_joint_skeleton_is_accepted_and_26_is_not() -> None:
     assert decode(encode(two_hand_frame(25)), HandTrackingFrame).left.T_wrist_joints.shape == (25, 4, 4)
-    with pytest.raises(ValueError, match="25 or 27"):
+    with pytest.raises(ValueError, match=re.escape("shape must be (25|27, 4, 4), got (26, 4, 4)")):
         two_hand_frame(26)
 
 

@@ -68,6 +68,7 @@ def same_model(a: Any, b: Any) -> bool:
     if isinstance(a, BaseModel):
         return (type(a) is type(b) and list(a.__dict__) == list(b.__dict__)
                 and a.model_fields_set == b.model_fields_set
+                and a.__pydantic_extra__ == b.__pydantic_extra__ and a.__pydantic_private__ == b.__pydantic_private__
                 and all(same_model(a.__dict__[k], b.__dict__[k]) for k in a.__dict__))
     if isinstance(a, dict):
         return isinstance(b, dict) and a.keys() == b.keys() and all(same_model(a[k], b[k]) for k in a)
@@ -344,6 +345,7 @@ def test_only_arrays_the_batch_built_for_that_very_field_skip_the_field_validato
 _SPECS = [
     ArraySpec("float64", (4, 4), homogeneous=True),
     ArraySpec("float64", (None, 4, 4), homogeneous=True),
+    ArraySpec("float64", ((2, 3), 4, 4), homogeneous=True),
     ArraySpec("float64", (None,)),
     ArraySpec("float64", (3,), allow_nonfinite=True),
     ArraySpec("float32", (None, 2)),
@@ -365,7 +367,8 @@ def _reference_arrays(specs: list[ArraySpec], wires: list[Any]) -> list[np.ndarr
 
 @st.composite
 def _wire_for(draw: st.DrawFn, spec: ArraySpec) -> Any:
-    shape = [draw(st.integers(0, 4)) if n is None else n for n in spec.shape]
+    shape = [draw(st.integers(0, 4)) if n is None else draw(st.sampled_from((1, *n))) if isinstance(n, tuple)
+             else n for n in spec.shape]
     count = int(np.prod(shape))
     if spec.np_dtype.kind == "f":
         values = draw(st.lists(st.sampled_from([0.0, 1.0, -0.0, 2.5, np.nan, np.inf, -np.inf, 1e308]),
@@ -403,7 +406,7 @@ def test_wire_batch_accepts_exactly_what_the_field_validators_accept(data: st.Da
 
 def _crafted(spec: ArraySpec) -> list[tuple[dict[str, Any], bool]]:
     """Wire maps of ``spec``: a valid one, and one per value rule broken (with whether it is valid)."""
-    shape = [2 if n is None else n for n in spec.shape]
+    shape = [2 if n is None else n[0] if isinstance(n, tuple) else n for n in spec.shape]
     base = np.zeros(shape, dtype=spec.np_dtype)
     if spec.homogeneous:
         base[..., 3, 3] = 1.0

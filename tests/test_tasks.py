@@ -9,16 +9,23 @@ from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
+from test_robot_driver_sim import contacts_of, solve_ik
 
 from bunny.frames import world_wrist_from_avp_anchor
 from bunny.human_hand import THUMB
 from bunny.messages import SIDES
+from bunny.robots import R_HANDBASE_EE
 from bunny_services.pose_bridge.scripts import PALM_DOWN
+from bunny_services.robot_driver.config import RobotDriverConfig
+from bunny_services.robot_driver.drivers.base import SideTargets
+from bunny_services.robot_driver.drivers.mujoco_sim import MujocoSim
 from bunny_services.robot_driver.scene import BIN_HALF_M, OBJECTS, TOY, full_layout
 from bunny_services.tasks.operator import R_PALM_IN, REST, ScriptedOperator, World
 from bunny_services.tasks.suite import (
+    CUP_GRASP_M,
     CUP_HALF_HEIGHT_M,
     HOLD_BIN_M,
+    POUR_TILT_RAD,
     TASKS,
     TOY_GRASP_M,
     TOY_HALF_HEIGHT_M,
@@ -147,6 +154,67 @@ def test_pour_needs_the_cup_tipped_with_its_mouth_over_the_held_bin() -> None:
     assert not task.success(world(over + np.array([0, 0.15, 0]), np.radians(120), held), start)  # beside the bin
     assert not task.success(world(over, np.radians(120), start_ee), start)  # nobody holds the bin
     assert not task.success(world(over, np.radians(120), held, (0.05, 0, 0)), start)  # the bin slid away
+
+
+def test_the_cup_is_stiff_and_the_side_grasp_holds_it_through_the_carry_and_the_pour() -> None:
+    """The pour operator's grasp, without the pipeline: the side grasp closes on the cup, lifts it
+    15 cm, carries it 35 cm and turns the hand over 120° about the fingers' axis; the cup stays
+    where the grasp put it in the hand (no creep under its weight, no turning) and is tipped out."""
+    sim = MujocoSim(RobotDriverConfig(sim={"realtime": False, "viewer": False}))
+    sim.connect()
+    try:
+        m, d = sim.model, sim.data
+        cup = m.geom("cup")
+        assert 0.02 <= m.body("cup").mass[0] <= 0.2  # a plastic cup, a little in it
+        assert cup.solimp[1] >= 0.99 and cup.solmix[0] >= 100  # stiff: its own contact softness
+        p_cup = np.array([0.62, -0.25, CUP_HALF_HEIGHT_M])
+        sim.reset(None, full_layout({"cup": (p_cup, np.array([1.0, 0, 0, 0]))}))
+        R_ee = R_PALM_IN["right"]
+        to_base = np.array(R_HANDBASE_EE).T  # the ee frame is the hand base turned by R_HANDBASE_EE
+        grasp = p_cup + CUP_GRASP_M
+        home = np.array(sim.sim.home_q_rad)
+        left = SideTargets(home, np.zeros(6))
+        thumb_out = np.array([0.1, 0.1, 0.1, 0.0, 0.0, -1.73])  # fingers open, thumb out of the palm
+        grip = np.array([1.0, 0.95, 1.0, 1.14, 0.76, -1.74])  # what hand-retarget makes of GRIP
+        q = home
+
+        def go(p: np.ndarray, R: np.ndarray, hand_from: np.ndarray, hand_to: np.ndarray,
+               duration_s: float) -> np.ndarray:
+            q1 = solve_ik(m, "right", q, "right_base", p, R @ to_base)
+            for a in np.linspace(0, 1, round(duration_s / 0.02)):
+                a = a * a * (3 - 2 * a)
+                sim.apply({"right": SideTargets(q + a * (q1 - q), hand_from + a * (hand_to - hand_from)),
+                           "left": left})
+                sim.advance(0.02)
+            return q1
+
+        def in_hand() -> tuple[np.ndarray, np.ndarray]:
+            """The cup's centre and axis in the ee frame."""
+            R = d.body("right_base").xmat.reshape(3, 3) @ np.array(R_HANDBASE_EE)
+            return R.T @ (d.body("cup").xpos - d.body("right_base").xpos), R.T @ d.body("cup").xmat.reshape(3, 3)[:, 2]
+
+        for offset in ([-0.02, -0.09, 0.12], [-0.02, -0.09, 0], [0, 0, 0]):  # beside it, down, slide in
+            q = go(grasp + np.array(offset), R_ee, thumb_out, thumb_out, 1.0)
+        q = go(grasp, R_ee, thumb_out, grip, 1.0)
+        q = go(grasp + np.array([0, 0, 0.15]), R_ee, grip, grip, 1.5)
+        p0, axis0 = in_hand()
+        assert d.body("cup").xpos[2] > p_cup[2] + 0.13  # lifted
+        assert {"right_base", "right_thumb_L2"} <= contacts_of(sim, "cup")  # between palm, thumb, fingers
+        q = go(grasp + np.array([-0.12, 0.3, 0.15]), R_ee, grip, grip, 4.0)  # carry it 32 cm
+        sim.advance(1.0)
+        p1, axis1 = in_hand()
+        assert np.linalg.norm(p1 - p0) < 0.005, (p0, p1)  # measured 12 mm (creeping down) with soft contacts
+        assert axis1 @ axis0 > np.cos(np.radians(5))
+        c, s = np.cos(-POUR_TILT_RAD), np.sin(-POUR_TILT_RAD)
+        turned = np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]]) @ R_ee
+        q = go(grasp + np.array([-0.12, 0.3, 0.2]), turned, grip, grip, 2.5)  # pour
+        sim.advance(1.5)
+        p2, axis2 = in_hand()
+        tilt = np.degrees(np.arccos(d.body("cup").xmat.reshape(3, 3)[2, 2]))
+        assert tilt > 95, tilt  # tipped out
+        assert np.linalg.norm(p2 - p0) < 0.008 and axis2 @ axis0 > np.cos(np.radians(5)), (p0, p2)
+    finally:
+        sim.disconnect()
 
 
 def test_bunny_eval_runs_one_trial_through_the_pipeline_and_records_it(tmp_path: Path) -> None:

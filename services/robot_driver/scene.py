@@ -1,9 +1,10 @@
 """The simulated workcell: the generated bimanual robots plus graspable objects and cameras.
 
 Pure MuJoCo (no bus). The robot part comes from :func:`bunny.robots.build_mjcf` unchanged; this
-module adds, with ``mujoco.MjSpec``: a box, a cup (cylinder), a soft toy (a slim plush "bunny":
-a cylinder body, a sphere head, visual ears; soft contacts, :data:`TOY`), a bin, a carton, each
-on a free joint, and the two cameras of the paper (front, top). Object geoms use contype = conaffinity = 1, so they collide with the robot geoms
+module adds, with ``mujoco.MjSpec``: a box, a plastic cup (a cylinder, stiff contacts, :data:`CUP`),
+a soft toy (a slim plush "bunny": a cylinder body, a sphere head, visual ears; soft contacts,
+:data:`TOY`), a bin, a carton, each on a free joint, and the two cameras of the paper (front,
+top). Object geoms use contype = conaffinity = 1, so they collide with the robot geoms
 (contype 2, conaffinity 1), the table and each other.
 """
 
@@ -67,7 +68,32 @@ class ToySpec:
 
 TOY = ToySpec()
 
-CUP_RADIUS_M, CUP_HALF_HEIGHT_M = 0.022, 0.065
+
+@dataclass(frozen=True)
+class CupSpec:
+    """The cup: a tall slim plastic cup (a cylinder), 4.4 cm across, 13 cm tall, 70 g (some contents).
+
+    Its contacts are those of a stiff plastic wall that gives a little: ``solref`` 10 ms time
+    constant and ``solimp`` reaching 0.99 impedance over 2 mm of penetration, with a large
+    ``solmix`` so these (not the mean with the hand's softer defaults) set every contact of the
+    cup; torsional friction (``condim`` 4). With MuJoCo's default softness (impedance 0.9-0.95,
+    20 ms) the squeezed cup sank ~1 cm into palm and thumb and crept out of the grasp under its
+    own weight at ~5 mm/s (a soft constraint lets a loaded friction contact slip at a velocity
+    proportional to ``1 - impedance``), turning and sliding out of the hand within a carry.
+    """
+
+    radius_m: float = 0.022
+    half_height_m: float = 0.065
+    mass_kg: float = 0.07
+    condim: int = 4
+    friction: tuple[float, float, float] = (1.0, 0.01, 0.001)
+    solref: tuple[float, float] = (0.01, 1.0)
+    solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.002, 0.5, 2)
+    solmix: float = 1000.0
+
+
+CUP = CupSpec()
+CUP_RADIUS_M, CUP_HALF_HEIGHT_M = CUP.radius_m, CUP.half_height_m
 
 OBJECTS: tuple[ObjectSpec, ...] = (
     ObjectSpec("box", (0.45, -0.25), 0.025),
@@ -90,9 +116,12 @@ def _add_object_geoms(body: mujoco.MjsBody, name: str) -> None:
     if name == "box":  # a 5 cm cube, 100 g
         body.add_geom(name="box", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, 0.025],
                       mass=0.1, rgba=[0.85, 0.2, 0.2, 1], **common)
-    elif name == "cup":  # a tall slim cup, 4.4 cm diameter, 13 cm tall, 70 g (the side grasp closes on it)
-        body.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[CUP_RADIUS_M, CUP_HALF_HEIGHT_M, 0],
-                      mass=0.07, rgba=[0.2, 0.45, 0.85, 1], **common)
+    elif name == "cup":  # a tall slim plastic cup (the side grasp closes on it): stiff contacts, :data:`CUP`
+        c = CUP
+        body.add_geom(name="cup", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[c.radius_m, c.half_height_m, 0],
+                      mass=c.mass_kg, rgba=[0.2, 0.45, 0.85, 1],
+                      **{**common, "condim": c.condim, "friction": list(c.friction), "solref": list(c.solref),
+                         "solimp": list(c.solimp), "solmix": c.solmix})
     elif name == "toy":  # a sitting plush bunny: a soft body the hand can wrap, a head, floppy ears
         t = TOY
         soft = {**common, "condim": t.condim, "friction": list(t.friction), "solref": list(t.solref),
