@@ -409,15 +409,16 @@ def _typed_decoder(cls: type[BaseModel], keys: tuple[str, ...]) -> tuple[msgspec
     return msgspec.msgpack.Decoder(tuple[Literal[cls.SCHEMA], Literal[cls.VERSION[0]], int, struct]), tree  # type: ignore[valid-type]
 
 
-_PLAIN, _ARRAY, _FIXED_ARRAY, _MODEL = "plain", "array", "fixed array", "model"
+_PLAIN, _ARRAY, _MODEL = "plain", "array", "model"
 
 
 class _Encoder:
     """Writes one model as msgpack: the bytes ``packb(model.model_dump())`` gives.
 
     msgpack is compositional (a map is its header, then each key and value packed on its own),
-    so the pieces can be precomputed: the map header, each field's packed name and, for a fixed
-    dtype and shape, the wire map of an array up to its raw bytes. Values: a scalar of an expected
+    so the pieces can be precomputed: the map header, each field's packed name and, for the
+    field's dtype, the wire map of an array up to its raw bytes, per shape (cached: the shapes a
+    field takes are few, often one). Values: a scalar of an expected
     exact type, packed as is (model_dump returns it unchanged); an array, as :func:`to_wire`
     gives it; a nested model, recursively.
     """
@@ -442,15 +443,18 @@ class _Encoder:
                 if type(value) not in arg:
                     raise TypeError(name)
                 out.append(packer.pack(value))
-            elif kind is _FIXED_ARRAY:
-                spec, header = arg
-                if type(value) is np.ndarray and value.shape == spec.shape and value.dtype == spec.np_dtype:
+            elif kind is _ARRAY:
+                spec, headers = arg
+                if type(value) is np.ndarray and value.dtype == spec.np_dtype:
+                    header = headers.get(value.shape)
+                    if header is None:
+                        header = _array_header(spec, value.shape, packer)
+                        if len(headers) < _MAX_HEADERS:
+                            headers[value.shape] = header
                     out.append(header)
                     out.append(value.tobytes())  # C order, as to_wire
                 else:  # what model_dump gives for any other value
                     out.append(packer.pack(to_wire(value)))
-            elif kind is _ARRAY:
-                out.append(packer.pack(to_wire(value)))
             else:
                 if type(value) is not arg.cls:
                     raise TypeError(name)
@@ -578,10 +582,11 @@ def _compile_encoder(cls: type[BaseModel], packer: msgpack.Packer,
         spec = _array_spec(info)
         sub_cls = _nested_model(info)
         if spec is not None:
-            if spec._fixed_shape is None:
-                fields.append((name, _ARRAY, None))
-            else:
-                fields.append((name, _FIXED_ARRAY, (spec, _fixed_array_header(spec, packer))))
+            headers: dict[tuple[int, ...], bytes] = {}
+            if spec._fixed_shape is not None:
+                shape = tuple(spec._fixed_shape)
+                headers[shape] = _array_header(spec, shape, packer)
+            fields.append((name, _ARRAY, (spec, headers)))
         elif sub_cls is not None:
             sub = _compile_encoder(sub_cls, packer, seen | {cls})
             if sub is None:
@@ -595,11 +600,16 @@ def _compile_encoder(cls: type[BaseModel], packer: msgpack.Packer,
     return _Encoder(cls, fields, packer)
 
 
-def _fixed_array_header(spec: ArraySpec, packer: msgpack.Packer) -> bytes:
-    """The packed wire map of a fixed-shape array up to its raw bytes, as msgpack packs it."""
-    n = spec._itemsize * math.prod(spec.shape)  # type: ignore[arg-type]
+#: Most shapes whose array header an encoder field keeps (a free axis could take many).
+_MAX_HEADERS = 16
+
+
+def _array_header(spec: ArraySpec, shape: tuple[int, ...], packer: msgpack.Packer) -> bytes:
+    """The packed wire map of a ``spec``-dtype array of ``shape`` up to its raw bytes, as
+    msgpack packs ``to_wire``'s map."""
+    n = spec._itemsize * math.prod(shape)
     whole = packer.pack({"dtype": _WIRE_DTYPE.get(spec.np_dtype, spec.np_dtype.str),
-                         "shape": list(spec.shape), "data": bytes(n)})
+                         "shape": list(shape), "data": bytes(n)})
     return whole[: len(whole) - n]
 
 
