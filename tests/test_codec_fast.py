@@ -194,6 +194,34 @@ def test_batch_decoding_gives_the_reference_model(cls: type[Message]) -> None:
     check()
 
 
+@pytest.mark.parametrize("cls", [c for c in FAST_DECODED if codec._decoder(c).typed is not None],
+                         ids=lambda c: c.__name__)
+def test_the_typed_path_takes_every_valid_message_itself(cls: type[Message]) -> None:
+    """(Not the reference path behind it: that would be correct, only slow.)"""
+    plan = codec._decoder(cls)
+
+    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(model_strategy(cls))
+    def check(msg: Message) -> None:
+        payload = encode(msg)
+        with reference_codec():
+            want = decode(payload, cls)
+        assert same_model(plan.decode_typed(payload), want)
+
+    check()
+
+
+def test_a_field_of_a_newer_minor_version_is_ignored_as_the_reference_ignores_it() -> None:
+    env = msgpack.unpackb(encode(frame()))
+    env[2] += 1
+    env[3]["future"] = {"nested": [1, "two", b"3"]}
+    env[3]["left"]["future"] = 4.5
+    payload = msgpack.packb(env, use_bin_type=True)
+    assert codec._decoder(HandTrackingFrame).decode_typed(payload) is None  # refused: the reference decides
+    kind, msg = assert_decodes_like_reference(payload, HandTrackingFrame)
+    assert kind == "ok" and same_model(msg, decode(encode(frame()), HandTrackingFrame))
+
+
 def _array_paths(body: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
     out = []
     for key, value in body.items():
