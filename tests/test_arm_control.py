@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -364,6 +367,26 @@ def test_a_solver_missing_from_the_cache_runs_uncompiled_until_its_background_bu
     again = ArmController("left", cfg)  # the next start finds it in the cache: compiled at once
     assert again.solver.compiled and again.solver.builder is None
     ctl_mod._SOLVERS.clear()
+
+
+def test_builds_in_threads_never_change_the_working_directory(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """It is the whole process's: background builds run next to the service's threads."""
+    import threading
+
+    import casadi as ca
+
+    from bunny_services.arm_control.solver import compile_cached
+
+    x = ca.SX.sym("x", 40)
+    funcs = [ca.Function(f"f{i}", [x], [ca.densify(ca.sin(x) * (i + 1))]) for i in range(4)]
+    cwd, seen = os.getcwd(), set()
+    threads = [threading.Thread(target=compile_cached, args=(f, f"k{i}", tmp_path)) for i, f in enumerate(funcs)]
+    for t in threads:
+        t.start()
+    while any(t.is_alive() for t in threads):
+        seen.add(os.getcwd())
+    assert seen <= {cwd} and len(list(tmp_path.glob("k*/solver.so"))) == 4
+    assert not (Path(cwd) / "solver.c").exists()
 
 
 def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]

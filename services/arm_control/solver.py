@@ -135,7 +135,7 @@ class NlpSolver:
             self._compiled = CFunction.load(self._solver, lib)
         self.compiled = True
 
-    def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, str], None]) -> None:
+    def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, Path], None]) -> None:
         t0 = time.monotonic()
         try:
             self._use(compile_cached(self._solver, key, cache, source))
@@ -170,21 +170,25 @@ class NlpSolver:
         return float(self._f(q, p))
 
 
-def _solver_source(solver: ca.Function, c_file: str) -> None:
-    """The whole (sqpmethod) solver as one C file."""
-    solver.generate(c_file, {"with_header": False})
+# Sources are written into their folder by prefix, never by changing the working directory: that
+# is the whole process's, and builds run in background threads.
+def _solver_source(solver: ca.Function, folder: Path) -> None:
+    """The whole (sqpmethod) solver as one C file, ``folder/solver.c``."""
+    cg = ca.CodeGenerator("solver.c", {"with_header": False})  # what Function.generate does
+    cg.add(solver)
+    cg.generate(f"{folder}{os.sep}")
 
 
-def _ipopt_callbacks_source(solver: ca.Function, c_file: str) -> None:
+def _ipopt_callbacks_source(solver: ca.Function, folder: Path) -> None:
     """IPOPT's callbacks of an SX ``nlpsol`` as one C file (the solver itself stays in the wheel)."""
-    cg = ca.CodeGenerator(c_file, {"with_header": False})
+    cg = ca.CodeGenerator("solver.c", {"with_header": False})
     for name in IPOPT_CALLBACKS:
         cg.add(solver.oracle() if name == "nlp" else solver.get_function(name))
-    cg.generate()
+    cg.generate(f"{folder}{os.sep}")
 
 
 def compile_cached(fn: ca.Function, key: str, cache_dir: Path,
-                   source: Callable[[ca.Function, str], None] = _solver_source) -> Path | None:
+                   source: Callable[[ca.Function, Path], None] = _solver_source) -> Path | None:
     """Generate C for ``fn`` (``source`` writes it), compile it with gcc once per key and return
     the library; None (logged) when there is no C compiler. A file lock keeps parallel builders
     (tests, both arms' processes) from racing; the library appears atomically."""
@@ -278,19 +282,14 @@ def _compiler() -> str | None:
 
 
 def _build(fn: ca.Function, folder: Path, lib: Path,
-           source: Callable[[ca.Function, str], None] = _solver_source) -> None:
+           source: Callable[[ca.Function, Path], None] = _solver_source) -> None:
     cc = _compiler()
     if cc is None:
         raise SolverBuildError("no C compiler (gcc/cc) on PATH: set solver.codegen=false")
     t0 = time.monotonic()
     src = folder / "solver.c"
     tmp = folder / f"solver.{os.getpid()}.so"
-    cwd = os.getcwd()
-    try:
-        os.chdir(folder)  # casadi writes generated files relative to the working directory
-        source(fn, "solver.c")
-    finally:
-        os.chdir(cwd)
+    source(fn, folder)
     cmd = [cc, "-O2", "-fPIC", "-shared", "-o", str(tmp), str(src), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
