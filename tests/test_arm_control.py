@@ -127,6 +127,7 @@ def assert_safe(ctl: ArmController, q_prev: np.ndarray, q: np.ndarray, q_other: 
     c, _ = ctl.checks(q, other_fine)
     assert c.self_m >= s.margin_m, c
     assert c.other_m >= s.margin_m, c
+    assert c.hand_m >= s.hand_margin_m, c
     assert c.env_m >= s.env_margin_m, c
     if ctl.config.terms.singularity:
         assert c.sigma_min >= s.sigma_floor, c
@@ -439,7 +440,8 @@ def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen
         assert np.abs(coarse - np.c_[other.coarse.centers_world(q_other), other.coarse.radii_m]).max() < 1e-12
         for o in (fine, None):
             got, want = measure(q, o, 0.06, 0.015), reference_measure(models, q, o, 0.06, 0.015)
-            for a, b in ((got.self_m, want.self_m), (got.other_m, want.other_m), (got.env_m, want.env_m)):
+            for a, b in ((got.self_m, want.self_m), (got.other_m, want.other_m), (got.env_m, want.env_m),
+                         (got.hand_m, want.hand_m)):
                 assert a == b or abs(a - b) < 1e-9
             assert got.active == want.active
             assert np.abs(got.J - want.J).max() < 1e-12 and np.abs(got.T_world_ee - want.T_world_ee).max() < 1e-12
@@ -447,6 +449,39 @@ def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen
             assert np.abs(J - want.J).max() < 1e-12 and np.abs(T - want.T_world_ee).max() < 1e-12
             actives.append(want.active)
     assert min(actives) < max(actives)  # the samples include configurations near contact and far from it
+
+
+# The handover's moment (from a recorded trial): the right hand holds the toy over the middle, the
+# left comes from below, palm up, fingers pointing right.
+Q_HANDOVER = {"left": np.array([-0.4116, 0.6971, -0.0347, 1.275, -1.8831, 1.2057, 1.0452]),
+              "right": np.array([0.7296, 0.3368, 0.0603, 1.2064, 4.1232, 1.0058, -0.6985])}
+
+
+def _left_hand_rises(arms: dict[str, ArmController], lift_m: tuple[float, float, float], n: int = 300) -> dict[str, list]:
+    T0 = {s: arms[s].models.fine.T_world_ee(Q_HANDOVER[s]) for s in arms}
+    goal = T0["left"][:3, 3] + np.asarray(lift_m)
+    targets: dict[str, list[np.ndarray]] = {"right": [T0["right"]] * n, "left": []}
+    for k in range(n):
+        T = T0["left"].copy()
+        T[:3, 3] += min(1.0, k / 80) * (goal - T0["left"][:3, 3])
+        targets["left"].append(T)
+    return _run_both(arms, targets, {s: Q_HANDOVER[s].copy() for s in arms})  # asserts every tick
+
+
+def test_the_two_hands_come_within_centimetres_to_pass_an_object(arms) -> None:  # type: ignore[no-untyped-def]
+    """Their coarse spheres would hold them ~12 cm apart: hand to hand is left to the filter."""
+    log = _left_hand_rises(arms, (0.0, -0.05, 0.10))
+    assert log["left"][0].checks.hand_m > 0.10
+    assert log["left"][-1].checks.hand_m < 0.025 and log["left"][-1].pos_err_m < 0.01
+
+
+def test_the_filter_stops_the_hands_at_their_margin(arms) -> None:  # type: ignore[no-untyped-def]
+    log = _left_hand_rises(arms, (0.0, -0.10, 0.15))  # into the right hand
+    s = arms["left"].config.safety
+    hand_m = [st.checks.hand_m for st in log["left"]]
+    assert min(hand_m) >= s.hand_margin_m and hand_m[-1] < s.hand_margin_m + 0.002
+    assert log["left"][-1].pos_err_m > 0.03  # held short of the target
+    assert log["right"][-1].pos_err_m < 0.02  # the other hand kept (about) its place
 
 
 # ----------------------------------------------------------------------------- teleop

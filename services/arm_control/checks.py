@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from .objective import FLOOR_Z, OBSTACLE_BOXES, hash_model
+from .objective import FLOOR_Z, HAND_BODY, OBSTACLE_BOXES, hash_model
 from .solver import CFunction, compile_cached, default_cache_dir
 
 if TYPE_CHECKING:
@@ -35,9 +35,10 @@ class Measurement:
     """Surface distances [m] (min over each group), pairs within activation, and the ee."""
 
     self_m: float
-    other_m: float  # inf without another arm
+    other_m: float  # to the other arm, hand-to-hand pairs apart; inf without another arm
     env_m: float
-    active: int
+    hand_m: float  # between the two hands (spheres on the hand body); inf without another arm
+    active: int  # pairs within activation of a cost hinge (hand-to-hand pairs have none)
     J: np.ndarray  # (6, 7) world-aligned geometric Jacobian at the ee
     T_world_ee: np.ndarray  # (4, 4)
 
@@ -45,6 +46,13 @@ class Measurement:
 def _box_sdf_np(c: np.ndarray, center: tuple, half: tuple) -> np.ndarray:
     d = np.abs(c - np.asarray(center)) - np.asarray(half)
     return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+
+
+def _hand_pairs(models: ArmModels) -> np.ndarray:
+    """(moving fine spheres, fine spheres of the other arm): True where both are on the hand
+    (both arms' sphere lists have the same layout)."""
+    hand = np.array([s.body == HAND_BODY for s in models.fine.model.spheres])
+    return hand[models.moving_fine][:, None] & hand[None, :]
 
 
 def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray | None,
@@ -58,14 +66,14 @@ def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray |
     mv = models.moving_fine
     Cm, rm = C[mv], r[mv]
     d_env = np.concatenate([_box_sdf_np(Cm, c, h) - rm for c, h in OBSTACLE_BOXES] + [Cm[:, 2] - FLOOR_Z - rm])
+    d_other = d_hand = np.array([np.inf])
     if other_fine is not None:
-        d_other = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2)
-                   - rm[:, None] - other_fine[None, :, 3]).ravel()
-    else:
-        d_other = np.array([np.inf])
+        d = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2) - rm[:, None] - other_fine[None, :, 3])
+        hand = _hand_pairs(models)
+        d_other, d_hand = d[~hand], d[hand]
     active = int((d_self < act_m).sum() + (d_env < act_env_m).sum() + (d_other < act_m).sum())
-    return Measurement(float(d_self.min()), float(d_other.min()), float(d_env.min()), active,
-                       kin.jac(q), kin.T_world_ee(q))
+    return Measurement(float(d_self.min()), float(d_other.min()), float(d_env.min()), float(d_hand.min()),
+                       active, kin.jac(q), kin.T_world_ee(q))
 
 
 def _geometry_function(models: ArmModels) -> ca.Function:
@@ -103,6 +111,8 @@ class Measure:
         self._rm = self._r[self._mv]
         self._box_c = np.array([c for c, _ in OBSTACLE_BOXES])[:, None, :]
         self._box_h = np.array([h for _, h in OBSTACLE_BOXES])[:, None, :]
+        self._hand = _hand_pairs(models)
+        self._arm = ~self._hand
 
     @classmethod
     def build(cls, models: ArmModels, *, codegen: bool, cache_dir: Path | None = None) -> Measure:
@@ -128,14 +138,15 @@ class Measure:
         d_floor = Cm[:, 2] - FLOOR_Z - rm
         active = np.count_nonzero(d_self < act_m) + np.count_nonzero(d_box < act_env_m) + \
             np.count_nonzero(d_floor < act_env_m)
-        other_m = float("inf")
+        other_m = hand_m = float("inf")
         if other_fine is not None:
             Co = other_fine[:, :3]
             d2 = sq[self._mv][:, None] + np.einsum("ij,ij->i", Co, Co)[None, :] - 2.0 * (Cm @ Co.T)
-            d_other = np.sqrt(np.maximum(d2, 0.0)) - rm[:, None] - other_fine[None, :, 3]
-            other_m = float(d_other.min())
+            d_all = np.sqrt(np.maximum(d2, 0.0)) - rm[:, None] - other_fine[None, :, 3]
+            d_other, d_hand = d_all[self._arm], d_all[self._hand]
+            other_m, hand_m = float(d_other.min()), float(d_hand.min())
             active += np.count_nonzero(d_other < act_m)
-        return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())),
+        return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())), hand_m,
                            int(active), np.asarray(J), _pose(p, R))
 
     def ee(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -118,13 +118,14 @@ class Checks:
     """What the safety filter measures at one q."""
 
     self_m: float  # min surface distance over checked self pairs
-    other_m: float  # min surface distance to the other arm (inf if none)
+    other_m: float  # min surface distance to the other arm, hand-to-hand pairs apart (inf if none)
     env_m: float  # min surface distance to table, pedestal, floor
     sigma_min: float
+    hand_m: float = float("inf")  # min surface distance between the two hands (inf if none)
 
     @property
     def min_sphere_m(self) -> float:
-        return min(self.self_m, self.other_m, self.env_m)
+        return min(self.self_m, self.other_m, self.env_m, self.hand_m)
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,7 @@ class ArmController:
         self.measure = get_measure(side, sc.codegen, sc.cache_dir)
         self._other_measure = get_measure("right" if side == "left" else "left", sc.codegen, sc.cache_dir)
         self._act_m, self._act_env_m = s.margin_m + s.activation_m, s.env_margin_m + s.env_activation_m
+        self._act_hand_m = s.margin_m + s.hand_activation_m
 
     # -- geometry of the other arm, as this arm sees it
     def other_spheres(self, q_other: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -175,13 +177,13 @@ class ArmController:
     def _checks(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, int, np.ndarray]:
         """The checks at ``q``, the pairs within activation and ``T_world_ee`` (one compiled call)."""
         m = self.measure(q, other_fine, self._act_m, self._act_env_m)
-        return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J)), m.active, m.T_world_ee
+        return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J), m.hand_m), m.active, m.T_world_ee
 
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
         s = self.config.safety
         eps = 1e-9
         for now, before, floor in ((c.self_m, c_prev.self_m, s.margin_m), (c.other_m, c_prev.other_m, s.margin_m),
-                                   (c.env_m, c_prev.env_m, s.env_margin_m)):
+                                   (c.env_m, c_prev.env_m, s.env_margin_m), (c.hand_m, c_prev.hand_m, s.hand_margin_m)):
             if now < floor and now < before - eps:  # below the floor and not improving
                 return False
         if self.config.terms.singularity and c.sigma_min < s.sigma_floor and c.sigma_min < c_prev.sigma_min - eps:
@@ -220,6 +222,7 @@ class ArmController:
         scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
                    "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
                    "sin_active": float(sin_active), "d_act_m": self._act_m, "d_act_env_m": self._act_env_m,
+                   "d_act_hand_m": self._act_hand_m,
                    "lambda_sin": s.manipulability_lambda, "paper_pos": w.paper_pos_per_m,
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
         p = pack_params(q_prev=q_prev, T_target=T, scalars=scalars,

@@ -8,7 +8,11 @@ The default forms are sums of squared residuals ``L = Σ r_k(q)²`` so a Gauss-N
 - smoothing: ``r = √w_smooth (q − q_prev)``.
 - collision (hinge): ``r_ij = √w_col max(0, d_act − d_ij)``, ``d_ij = |c_i − c_j| − r_i − r_j``, over
   this arm's pairs (same body and parent-child skipped) and pairs with the other arm's spheres
-  (world positions given as a parameter: each arm sees the other's current command).
+  (world positions given as a parameter: each arm sees the other's current command). The hand's
+  coarse spheres (up to 7 cm) would hold it ~12 cm from the other arm, too far to pass or hold
+  one object with the other hand: pairs of a hand with the other arm's links start at the shorter
+  ``d_act_hand``, and the two hands have no hinge (the safety filter keeps their fine spheres
+  ``hand_margin_m`` apart).
 - environment: ``r_j = √w_env max(0, d_act_env − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor.
 - singularity: ``r = √w_sin · a · max(0, 1 − m(q)/λ)``, ``m = √det(JJᵀ)``; ``a`` ∈ {0, 1} is set per
   solve from σ_min(J(q_prev)) < s_low (the paper's trigger).
@@ -41,7 +45,8 @@ HAND_BODY = "link7"
 
 #: Names of the scalar parameters, in order, after q_prev (7), p_t (3), R_t (9, column-major).
 SCALAR_PARAMS = ("w_pos", "w_rot", "w_smooth", "w_col", "w_env", "w_sin", "sin_active",
-                 "d_act_m", "d_act_env_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps")
+                 "d_act_m", "d_act_env_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps",
+                 "d_act_hand_m")
 
 
 @dataclass(frozen=True)
@@ -123,17 +128,24 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
 
     C, rad = coarse.sphere_centers, coarse.radii_m
     if spec.collision:
-        dists = []
+        dists, hand_dists = [], []
         for i, j in coarse.model.self_pairs:
             dists.append(ca.norm_2(C[:, i] - C[:, j]) - rad[i] - rad[j])
-        moving = [i for i, s in enumerate(coarse.model.spheres) if s.link not in FIXED_HEIGHT_LINKS]
+        spheres = coarse.model.spheres
+        moving = [i for i, s in enumerate(spheres) if s.link not in FIXED_HEIGHT_LINKS]
         for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
-            for j in range(spec.n_other):
-                dists.append(ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j])
+            for j in range(spec.n_other):  # (both arms' sphere lists have the same layout)
+                hands = (spheres[i].body == HAND_BODY) + (spheres[j].body == HAND_BODY)
+                if spec.collision_form == "hinge" and hands == 2:
+                    continue  # hand to hand: the filter's fine check
+                d_ij = ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j]
+                (hand_dists if hands and spec.collision_form == "hinge" else dists).append(d_ij)
         d = ca.vertcat(*dists)
         if spec.collision_form == "hinge":
             res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_m"] - d))
-        else:
+            if hand_dists:
+                res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hand_m"] - ca.vertcat(*hand_dists)))
+        else:  # the paper's form, as the paper has it: every pair
             scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
     if spec.environment:
         # The hand works at the table: its coarse enclosing spheres (up to 7 cm) would hold it

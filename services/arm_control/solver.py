@@ -67,7 +67,7 @@ IPOPT_EXTRA: dict = {}
 #: needs them at init; whether IPOPT evaluates nlp_grad per solve with calc_lam_p=False is not measured).
 IPOPT_CALLBACKS = ("nlp", "nlp_f", "nlp_g", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l", "nlp_grad")
 #: Bumped when what goes into a compiled library changes (part of the cache key).
-CODEGEN_VERSION = 3
+CODEGEN_VERSION = 4  # 4: the hands' shorter hinge with the other arm, none between them
 
 
 class NlpSolver:
