@@ -390,6 +390,35 @@ def test_builds_in_threads_never_change_the_working_directory(tmp_path) -> None:
     assert not (Path(cwd) / "solver.c").exists()
 
 
+def test_a_build_still_lands_in_the_cache_when_its_service_is_killed_mid_compile(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Trials, restarts and Ctrl-C stop services before a ~minute solver build is done: without
+    this, every start began the same build again and ran uncompiled."""
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    code = ("import casadi as ca, sys, pathlib\n"
+            "from bunny_services.arm_control.solver import compile_cached\n"
+            "x = ca.SX.sym('x', 60)\n"
+            "y = ca.vertcat(*[ca.sin(x[i]) * ca.cos(x[(i * 7) % 60]) for i in range(60)])\n"
+            "f = ca.Function('f', [x], [ca.densify(ca.jacobian(ca.jacobian(ca.sumsqr(y), x), x))])\n"
+            "compile_cached(f, 'k', pathlib.Path(sys.argv[1]))\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)])
+    deadline = time.monotonic() + 60
+    while not psutil.Process(proc.pid).children():  # the compiler's shell has started
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.kill()
+    proc.wait()
+    lib = tmp_path / "k" / "solver.so"
+    while not lib.exists():
+        assert time.monotonic() < deadline, "the library never appeared"
+        time.sleep(0.05)
+    assert not list((tmp_path / "k").glob("solver_*"))  # its source and temporary library are gone
+
+
 def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     import bunny_services.arm_control.solver as solver_mod
     from bunny_services.arm_control import controller as ctl_mod

@@ -172,19 +172,19 @@ class NlpSolver:
 
 # Sources are written into their folder by prefix, never by changing the working directory: that
 # is the whole process's, and builds run in background threads.
-def _solver_source(solver: ca.Function, folder: Path) -> None:
-    """The whole (sqpmethod) solver as one C file, ``folder/solver.c``."""
-    cg = ca.CodeGenerator("solver.c", {"with_header": False})  # what Function.generate does
+def _solver_source(solver: ca.Function, c_file: Path) -> None:
+    """The whole (sqpmethod) solver as one C file."""
+    cg = ca.CodeGenerator(c_file.name, {"with_header": False})  # what Function.generate does
     cg.add(solver)
-    cg.generate(f"{folder}{os.sep}")
+    cg.generate(f"{c_file.parent}{os.sep}")
 
 
-def _ipopt_callbacks_source(solver: ca.Function, folder: Path) -> None:
+def _ipopt_callbacks_source(solver: ca.Function, c_file: Path) -> None:
     """IPOPT's callbacks of an SX ``nlpsol`` as one C file (the solver itself stays in the wheel)."""
-    cg = ca.CodeGenerator("solver.c", {"with_header": False})
+    cg = ca.CodeGenerator(c_file.name, {"with_header": False})
     for name in IPOPT_CALLBACKS:
         cg.add(solver.oracle() if name == "nlp" else solver.get_function(name))
-    cg.generate(f"{folder}{os.sep}")
+    cg.generate(f"{c_file.parent}{os.sep}")
 
 
 def compile_cached(fn: ca.Function, key: str, cache_dir: Path,
@@ -287,12 +287,16 @@ def _build(fn: ca.Function, folder: Path, lib: Path,
     if cc is None:
         raise SolverBuildError("no C compiler (gcc/cc) on PATH: set solver.codegen=false")
     t0 = time.monotonic()
-    src = folder / "solver.c"
-    tmp = folder / f"solver.{os.getpid()}.so"
-    source(fn, folder)
-    cmd = [cc, "-O2", "-fPIC", "-shared", "-o", str(tmp), str(src), "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    # This builder's own file names: a service stopped mid-build leaves its compiler running
+    # while the next start builds again.
+    src, tmp = folder / f"solver_{os.getpid()}.c", folder / f"solver_{os.getpid()}.so"  # (C names)
+    source(fn, src)
+    # The compiler and the atomic rename (a reader never sees a half-written library) run in a
+    # session of their own: when the service stops (a trial's end, a restart) before a ~minute
+    # build is done, it still finishes and the next start finds the library.
+    script = '"$0" -O2 -fPIC -shared -o "$1" "$2" -lm && mv -f "$1" "$3"; rc=$?; rm -f "$2"; exit $rc'
+    proc = subprocess.run(["sh", "-c", script, cc, str(tmp), str(src), str(lib)], capture_output=True,
+                          text=True, check=False, start_new_session=True)
     if proc.returncode != 0:
         raise SolverBuildError(f"gcc failed on {src}: {proc.stderr[-2000:]}")
-    os.replace(tmp, lib)  # atomic: a reader never sees a half-written library
     log.info("compiled %s in %.1f s", lib, time.monotonic() - t0)
