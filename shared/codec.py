@@ -168,6 +168,10 @@ class _Decoder:
         self._batch = WireBatch(specs)
         self.batch = len(specs) >= _MIN_BATCH
         self.typed, self._typed_tree = typed if typed is not None else (None, None)
+        #: Per array: its key, dtype and, where the shape has free axes, the item size (the byte
+        #: count is then checked against the shape; for a fixed shape, msgspec checked it).
+        self._typed_arrays = tuple((key, spec.np_dtype, spec._itemsize if spec._fixed_shape is None else 0)
+                                   for key, spec in zip(keys, specs, strict=True))
 
     def decode_typed(self, data: bytes | bytearray | memoryview) -> BaseModel | None:
         """The message, or None for anything the typed path does not accept (the reference path
@@ -180,17 +184,16 @@ class _Decoder:
             _collect_typed(self._typed_tree, struct, nodes, wires, models, None, "")  # type: ignore[arg-type]
             arrays: list[np.ndarray] = []
             datas: list[bytes] = []
-            for spec, wire in zip(self._specs, wires, strict=True):
+            for (key, dtype, free_bytes), node, wire in zip(self._typed_arrays, nodes, wires, strict=True):
                 shape, raw = wire.shape, wire.data
                 # dtype, shape and (for a fixed shape) the byte count: checked while parsing
-                if spec._fixed_shape is None and len(raw) != spec._itemsize * math.prod(shape):
+                if free_bytes and len(raw) != free_bytes * math.prod(shape):
                     return None
-                arrays.append(np.ndarray(shape, spec.np_dtype, raw))
+                arrays.append(arr := np.ndarray(shape, dtype, raw))
                 datas.append(raw)
+                node[key] = arr  # (our own fresh dicts: dropped if a check below fails)
             if not self._batch.values_ok(arrays, datas):
                 return None
-            for node, key, arr in zip(nodes, self._keys, arrays, strict=True):
-                node[key] = arr
             msg = None
             for cls, node, fields_set, parent, key in models:  # innermost first
                 msg = _new_model(cls, node, fields_set)
