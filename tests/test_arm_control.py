@@ -675,3 +675,30 @@ def test_wrist_filter_low_passes_position_and_rotation() -> None:
     T, ev = f.update(wrist((0.02, 0, 1), yaw=0.2))
     assert ev == "ok" and np.isclose(T[0, 3], 0.01)  # type: ignore[index]
     assert np.isclose(rotation_angle(T[:3, :3].T @ wrist((0, 0, 1))[:3, :3]), 0.1)  # type: ignore[index]
+
+
+def test_a_library_built_for_another_objective_is_refused_not_called(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Its entry point would read and write past the buffers (the cache key reused after the
+    objective changed, as once happened): the signature is checked on load."""
+    import casadi as ca
+
+    from bunny_services.arm_control.solver import CFunction, SolverBuildError, compile_cached
+
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 4)
+    built = ca.Function("f", [x, p], [ca.densify(x * p[:3])])
+    lib = compile_cached(built, "k", tmp_path)
+    CFunction.load(built, lib)
+    p_more = ca.SX.sym("p", 5)  # one parameter more, same name
+    with pytest.raises(SolverBuildError, match="input 1 is 4x1"):
+        CFunction(ca.Function("f", [x, p_more], [ca.densify(x * p_more[:3])]), lib)
+
+
+def test_the_cache_key_follows_the_objective_itself() -> None:
+    from bunny_services.arm_control.objective import ProblemSpec, build_problem
+
+    models, other = arm_models("left"), arm_models("right")
+    spec = ProblemSpec("left", True, True, True, n_other=len(other.coarse.model.spheres))
+    a, b = build_problem(models.fine, models.coarse, spec), build_problem(models.fine, models.coarse, spec)
+    assert a.fingerprint() == b.fingerprint()
+    c = build_problem(models.fine, models.coarse, ProblemSpec("left", True, True, False, n_other=spec.n_other))
+    assert c.fingerprint() != a.fingerprint()

@@ -118,7 +118,7 @@ class Measure:
     def build(cls, models: ArmModels, *, codegen: bool, cache_dir: Path | None = None) -> Measure:
         geometry = _geometry_function(models)
         if codegen:
-            h = hashlib.sha256(f"geometry {CHECKS_VERSION} {models.side}".encode())
+            h = hashlib.sha256(f"geometry {CHECKS_VERSION} {models.side}".encode() + geometry.serialize().encode())
             for m in (models.fine.model, models.coarse.model):
                 hash_model(h, m)
             lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir())

@@ -99,6 +99,7 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolve
         from pathlib import Path
 
         prob = build_problem(models.fine, models.coarse, spec)
+        extra["problem"] = prob.fingerprint()
         _SOLVERS[key] = NlpSolver(prob, **opts, codegen=solver.codegen,
                                   cache_dir=Path(solver.cache_dir) if solver.cache_dir else None,
                                   key=spec.key(models.coarse.model, extra), background=solver.background_build)

@@ -90,6 +90,12 @@ class Problem:
     n_param: int
     H_gn: ca.SX  # Gauss-Newton Hessian 2 JᵣᵀJᵣ (valid when no paper terms)
 
+    def fingerprint(self) -> str:
+        """Hash of the problem's expressions (part of the cache key): a library built from any
+        other objective is never loaded for this one, whatever the version constants say."""
+        fn = ca.Function("problem", [self.x, self.p], [self.f, self.r])
+        return hashlib.sha256(fn.serialize().encode()).hexdigest()[:16]
+
     @property
     def least_squares(self) -> bool:
         return self.spec.ik_form == "squared" and not (self.spec.collision and self.spec.collision_form == "paper")

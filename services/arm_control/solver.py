@@ -132,7 +132,11 @@ class NlpSolver:
             # nlpsol on a library: IPOPT looks its callbacks up by name (nlp_f, nlp_hess_l, …)
             self._solver = ca.nlpsol("arm_ipopt_c", "ipopt", str(lib), self._ipopt_opts)
         else:
-            self._compiled = CFunction.load(self._solver, lib)
+            try:
+                self._compiled = CFunction.load(self._solver, lib)
+            except SolverBuildError:  # a library that does not fit (a stale cache): never call it
+                log.exception("not using %s: it stays uncompiled (delete the file to rebuild it)", lib)
+                return
         self.compiled = True
 
     def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, Path], None]) -> None:
@@ -206,6 +210,30 @@ def compile_cached(fn: ca.Function, key: str, cache_dir: Path,
     return lib
 
 
+def _check_signature(so: ctypes.CDLL, fn: ca.Function, lib: Path) -> None:
+    """Refuse a library whose entry point takes or gives other shapes than ``fn``: the call
+    would read and write past the buffers (a stale library under a reused cache key)."""
+    name = fn.name()
+    n_in, n_out = getattr(so, f"{name}_n_in"), getattr(so, f"{name}_n_out")
+    n_in.restype = n_out.restype = ctypes.c_longlong
+    if (n_in(), n_out()) != (fn.n_in(), fn.n_out()):
+        raise SolverBuildError(f"{lib}: {name} has {n_in()} inputs and {n_out()} outputs, not {fn.n_in()} and {fn.n_out()}")
+    for kind, expected in (("in", fn.sparsity_in), ("out", fn.sparsity_out)):
+        sparsity = getattr(so, f"{name}_sparsity_{kind}")
+        sparsity.restype = ctypes.POINTER(ctypes.c_longlong)
+        sparsity.argtypes = [ctypes.c_longlong]
+        for i in range(fn.n_in() if kind == "in" else fn.n_out()):
+            # casadi's compact form: [rows, cols, 1] when dense, else [rows, cols, column offsets
+            # (the first 0)..., row indices...]
+            sp = sparsity(i)
+            rows, cols = sp[0], sp[1]
+            nnz = rows * cols if sp[2] == 1 else sp[2 + cols]
+            want = expected(i)
+            if (rows, cols, nnz) != (want.size1(), want.size2(), want.nnz()):
+                raise SolverBuildError(f"{lib}: {name} {kind}put {i} is {rows}x{cols} (nnz {nnz}), "
+                                       f"not {want.size1()}x{want.size2()} (nnz {want.nnz()})")
+
+
 class CFunction:
     """A generated, compiled CasADi function called through ctypes on preallocated numpy buffers.
 
@@ -229,6 +257,7 @@ class CFunction:
             work = getattr(self._lib, f"{name}_work")
         except (OSError, AttributeError) as exc:
             raise SolverBuildError(f"cannot load {name} from {lib}: {exc}") from exc
+        _check_signature(self._lib, fn, lib)
         sizes = [ctypes.c_longlong() for _ in range(4)]  # casadi_int: long long in generated code
         if work(*map(ctypes.byref, sizes)) != 0:
             raise SolverBuildError(f"{name}_work failed")
