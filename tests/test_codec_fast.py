@@ -182,6 +182,24 @@ def test_threads_encode_concurrently_without_mixing_bytes() -> None:
     assert not bad
 
 
+def test_threads_decode_concurrently_and_each_gets_its_own_message() -> None:
+    msgs = [frame(seed=s) for s in range(4)] + [joint_state()]
+    payloads = [encode(m) for m in msgs]
+    bad: list[int] = []
+
+    def work(i: int) -> None:
+        for _ in range(300):
+            if encode(decode(payloads[i], type(msgs[i]))) != payloads[i]:
+                bad.append(i)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(msgs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not bad
+
+
 # ----------------------------------------------------------------------------- decoding
 @pytest.mark.parametrize("cls", FAST_DECODED, ids=lambda c: c.__name__)
 def test_batch_decoding_gives_the_reference_model(cls: type[Message]) -> None:
