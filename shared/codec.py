@@ -150,18 +150,17 @@ _Tree = tuple[tuple[str, ...], tuple[tuple[str, "_Tree"], ...]]
 
 
 class _Decoder:
-    """Finds a message type's arrays in a received body and validates them as one batch.
+    """A message type's fast decoding, its arrays' value checks made at once (:class:`WireBatch`).
 
-    Two paths, both ending in the message type's pydantic validator with the arrays handed in
-    already checked: :meth:`decode_typed` parses the payload with a msgspec decoder typed for
-    the whole envelope and every array map (the structural checks of
-    :meth:`ArraySpec._wire_parts`, in C, while parsing); :meth:`prevalidate` takes a body
-    msgpack already unpacked (``batch``: worth it from _MIN_BATCH arrays on).
+    Two paths. :meth:`decode_typed` (``typed``) parses the payload with a msgspec decoder typed
+    for the whole layout, which makes every check of the field validators and strict pydantic
+    while parsing, in C; the arrays' values are checked, and the models built from the checked
+    values. :meth:`prevalidate` (``batch``: worth it from _MIN_BATCH arrays on) takes a body
+    msgpack unpacked and hands pydantic its arrays already checked.
     """
 
-    def __init__(self, cls: type[BaseModel], tree: _Tree, keys: tuple[str, ...], specs: tuple[ArraySpec, ...],
+    def __init__(self, tree: _Tree, keys: tuple[str, ...], specs: tuple[ArraySpec, ...],
                  typed: tuple[msgspec.msgpack.Decoder[Any], _TypedTree] | None) -> None:
-        self._cls = cls
         self._tree = tree
         self._keys = keys  # of every array, in the order _collect finds them
         self._specs = specs
@@ -550,7 +549,7 @@ def _compile_decoder(cls: type[BaseModel]) -> _Decoder | None:
     typed = _typed_decoder(cls, tuple(keys))
     if typed is None and len(specs) < _MIN_BATCH:
         return None
-    return _Decoder(cls, tree, tuple(keys), tuple(specs), typed)
+    return _Decoder(tree, tuple(keys), tuple(specs), typed)
 
 
 #: Scalar annotations whose values model_dump returns unchanged, by exact type.
