@@ -203,7 +203,8 @@ def test_the_cup_is_stiff_and_the_side_grasp_holds_it_through_the_carry_and_the_
         q = go(grasp + np.array([-0.12, 0.3, 0.15]), R_ee, grip, grip, 4.0)  # carry it 32 cm
         sim.advance(1.0)
         p1, axis1 = in_hand()
-        assert np.linalg.norm(p1 - p0) < 0.005, (p0, p1)  # measured 12 mm (creeping down) with soft contacts
+        # (with MuJoCo's default contact softness: moved 40 mm in the hand and turned 19°, then fell out)
+        assert np.linalg.norm(p1 - p0) < 0.005, (p0, p1)  # measured 2 mm
         assert axis1 @ axis0 > np.cos(np.radians(5))
         c, s = np.cos(-POUR_TILT_RAD), np.sin(-POUR_TILT_RAD)
         turned = np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]]) @ R_ee

@@ -74,12 +74,13 @@ class CupSpec:
     """The cup: a tall slim plastic cup (a cylinder), 4.4 cm across, 13 cm tall, 70 g (some contents).
 
     Its contacts are those of a stiff plastic wall that gives a little: ``solref`` 10 ms time
-    constant and ``solimp`` reaching 0.99 impedance over 2 mm of penetration, with a large
+    constant, ``solimp`` impedance 0.99 at first touch and 0.995 past 2 mm, with a large
     ``solmix`` so these (not the mean with the hand's softer defaults) set every contact of the
     cup; torsional friction (``condim`` 4). With MuJoCo's default softness (impedance 0.9-0.95,
-    20 ms) the squeezed cup sank ~1 cm into palm and thumb and crept out of the grasp under its
-    own weight at ~5 mm/s (a soft constraint lets a loaded friction contact slip at a velocity
-    proportional to ``1 - impedance``), turning and sliding out of the hand within a carry.
+    20 ms) the squeezed cup sank ~1 cm into palm and thumb, and a soft friction constraint lets a
+    loaded contact slip at a speed proportional to ``1 - impedance``: under its own weight the
+    cup crept 4 cm in the hand and turned 19° in a 4 s carry, then fell out as the hand turned.
+    With these it creeps ~2 mm (tests/test_tasks.py).
     """
 
     radius_m: float = 0.022
@@ -88,7 +89,7 @@ class CupSpec:
     condim: int = 4
     friction: tuple[float, float, float] = (1.0, 0.01, 0.001)
     solref: tuple[float, float] = (0.01, 1.0)
-    solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.002, 0.5, 2)
+    solimp: tuple[float, float, float, float, float] = (0.99, 0.995, 0.002, 0.5, 2)
     solmix: float = 1000.0
 
 

@@ -216,9 +216,10 @@ def _carton_lifted(w: World, start: World) -> bool:
 R_PALM_UP_LEFT = np.column_stack([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 #: Where the right hand brings the toy: over the middle, high enough for the left arm under it.
 HANDOVER_TOY_M = np.array([0.50, 0.0, 0.30])
-#: The left palm's face this far under the toy's bottom; the ee this far to the left of the toy
-#: (the toy lands on the palm near the finger roots).
-HANDOVER_GAP_M, HANDOVER_LEFT_DY_M = 0.03, 0.075
+#: The left palm's face this far under the toy's bottom (the hands may come this close: arm-control
+#: keeps no hinge between them); the ee this far to the left of the toy (the toy sits on the palm
+#: near the finger roots).
+HANDOVER_GAP_M, HANDOVER_LEFT_DY_M = 0.005, 0.075
 
 
 def _handover_layout(rng: np.random.Generator) -> Layout:
@@ -229,7 +230,7 @@ def _handover_layout(rng: np.random.Generator) -> Layout:
 def _handover_steps() -> list[Step]:
     R = R_PALM_IN["right"]
     below = np.array([0.0, HANDOVER_LEFT_DY_M, -(TOY_HALF_HEIGHT_M + HANDOVER_GAP_M + PALM_FACE_M)])
-    cupped, caught = power_grasp(0.3), power_grasp(0.55)
+    cupped, caught = power_grasp(0.3), power_grasp(0.75)
 
     def left(dz: float, fingers: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
         return lambda w: {"left": Goal(w.pos("toy") + below + [0, 0, dz], R_PALM_UP_LEFT, fingers)}
@@ -239,11 +240,17 @@ def _handover_steps() -> list[Step]:
         Step("carry", carry_toy_to(lambda w: HANDOVER_TOY_M, "right", GRIP, R), move_s=5.0, tol_m=0.02),
         Step("offer", left(-0.08, cupped), move_s=3.0, tol_m=0.025),
         Step("under", left(0.0, cupped), move_s=1.5, tol_m=0.02, hold_s=0.3),
+        # the left fingers close round the toy's base while the right still holds it: an open palm
+        # let the tall toy tip off as it was let go
+        Step("catch", left(0.0, caught), move_s=0.8, tol_m=None, hold_s=0.4),
         # the right hand opens with its thumb kept out of the palm (swinging it in would bend it
         # across the toy and push it off the left palm)
-        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out(), R), move_s=0.8, tol_m=None, hold_s=0.5),
-        Step("withdraw", from_hand("right", [0, -0.06, 0.04], open_thumb_out(), R), move_s=1.0, tol_m=None,
-             hold_s=0.3),
+        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out(), R), move_s=0.8, tol_m=None, hold_s=1.0),
+        # sideways out of the fingers' reach first, slowly (fingers still touching drag the soft
+        # toy along), then up
+        Step("withdraw", from_hand("right", [0, -0.05, 0.0], open_thumb_out(), R), move_s=1.5, tol_m=None,
+             hold_s=0.2),
+        Step("clear", from_hand("right", [0, 0, 0.05], open_thumb_out(), R), move_s=1.0, tol_m=None, hold_s=0.2),
         Step("hold", lambda w: {"left": Goal(w.ee("left")[:3, 3], R_PALM_UP_LEFT, caught)}, move_s=0.8,
              tol_m=None, hold_s=1.0),
     ]
@@ -262,8 +269,17 @@ CUP_GRASP_M = side_grasp_m(CUP_RADIUS_M, CUP_HALF_HEIGHT_M)
 #: Pouring: the right hand turns about its fingers' axis (pronation) until the cup lies this far
 #: past horizontal, its mouth this high over the bin's centre, beside it until then.
 POUR_TILT_RAD, POUR_MOUTH_Z_M = math.radians(120.0), BIN_WALL_M + 0.06
-#: The left hand holds the bin: palm down on its far wall (+y), fingers forward.
-HOLD_BIN_M = np.array([-PALM_HALF_LENGTH_M, BIN_HALF_M, BIN_WALL_M + PALM_FACE_M + 0.01])
+#: The left hand holds the bin: palm down on its far wall's rim (+y), fingers pointing right (-y)
+#: over the bin, the wrist outside, towards the bin's front corner (beside where the cup's mouth
+#: comes). The wrist flange hangs ~3 cm below the palm face and ends ~2.5 cm behind the ee: a hand
+#: with its fingers along the wall (forward) rested on its wrist instead, on the wall and the near
+#: corner, and pushed the bin 1-3.5 cm as it came down (3 of 10 trials failed so). Tried and
+#: dropped: fingers hooked down inside the wall (they dragged the bin 1.5-3 cm towards the hand),
+#: the ee 1.5 cm further out (the left arm, folded more, missed the hold by up to 4 cm in 2 of 10
+#: trials and corrected it on the bin, dragging it), 2 cm further forward (8/10, neither failure
+#: the hold's: nothing gained).
+R_PALM_DOWN_FINGERS_RIGHT = np.column_stack([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+HOLD_BIN_M = np.array([0.05, BIN_HALF_M + 0.06, BIN_WALL_M + PALM_FACE_M])
 
 
 def _pour_layout(rng: np.random.Generator) -> Layout:
@@ -294,7 +310,8 @@ def _pour_goal(tilt_rad: float, mouth_dy_m: float, mouth_dz_m: float = 0.0) -> C
 
 def _pour_steps() -> list[Step]:
     def hold_bin(dz: float) -> Callable[[World], dict[Side, Goal]]:
-        return lambda w: {"left": Goal(w.pos("bin") + HOLD_BIN_M + [0, 0, dz], R_PALM_DOWN, open_hand())}
+        return lambda w: {"left": Goal(w.pos("bin") + HOLD_BIN_M + [0, 0, dz], R_PALM_DOWN_FINGERS_RIGHT,
+                                       open_hand())}
 
     return [
         Step("hold over", hold_bin(0.08), move_s=3.0, tol_m=0.02),
