@@ -164,40 +164,33 @@ def test_a_model_dump_failure_still_raises_from_encode() -> None:
         encode(broken)
 
 
-def test_threads_encode_concurrently_without_mixing_bytes() -> None:
-    msgs = [frame(seed=s) for s in range(4)] + [joint_state()]
-    want = [reference_encode(m) for m in msgs]
+def _in_threads(n: int, check: Callable[[int], bool], rounds: int = 300) -> list[int]:
+    """Run ``check(i)`` ``rounds`` times in each of ``n`` threads at once; the i that failed."""
     bad: list[int] = []
 
     def work(i: int) -> None:
-        for _ in range(300):
-            if encode(msgs[i]) != want[i]:
+        for _ in range(rounds):
+            if not check(i):
                 bad.append(i)
 
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(msgs))]
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(n)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    assert not bad
+    return bad
+
+
+def test_threads_encode_concurrently_without_mixing_bytes() -> None:
+    msgs = [frame(seed=s) for s in range(4)] + [joint_state()]
+    want = [reference_encode(m) for m in msgs]
+    assert not _in_threads(len(msgs), lambda i: encode(msgs[i]) == want[i])
 
 
 def test_threads_decode_concurrently_and_each_gets_its_own_message() -> None:
     msgs = [frame(seed=s) for s in range(4)] + [joint_state()]
     payloads = [encode(m) for m in msgs]
-    bad: list[int] = []
-
-    def work(i: int) -> None:
-        for _ in range(300):
-            if encode(decode(payloads[i], type(msgs[i]))) != payloads[i]:
-                bad.append(i)
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(msgs))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not bad
+    assert not _in_threads(len(msgs), lambda i: encode(decode(payloads[i], type(msgs[i]))) == payloads[i])
 
 
 # ----------------------------------------------------------------------------- decoding
