@@ -139,19 +139,20 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
             dists.append(ca.norm_2(C[:, i] - C[:, j]) - rad[i] - rad[j])
         spheres = coarse.model.spheres
         moving = [i for i, s in enumerate(spheres) if s.link not in FIXED_HEIGHT_LINKS]
+        hinge = spec.collision_form == "hinge"  # (the paper's form keeps every pair, as the paper has it)
         for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
             for j in range(spec.n_other):  # (both arms' sphere lists have the same layout)
                 hands = (spheres[i].body == HAND_BODY) + (spheres[j].body == HAND_BODY)
-                if spec.collision_form == "hinge" and hands == 2:
+                if hinge and hands == 2:
                     continue  # hand to hand: the filter's fine check
                 d_ij = ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j]
-                (hand_dists if hands and spec.collision_form == "hinge" else dists).append(d_ij)
+                (hand_dists if hinge and hands else dists).append(d_ij)
         d = ca.vertcat(*dists)
-        if spec.collision_form == "hinge":
+        if hinge:
             res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_m"] - d))
             if hand_dists:
                 res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hand_m"] - ca.vertcat(*hand_dists)))
-        else:  # the paper's form, as the paper has it: every pair
+        else:
             scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
     if spec.environment:
         # The hand works at the table: its coarse enclosing spheres (up to 7 cm) would hold it
