@@ -67,6 +67,11 @@ def test_the_json_form_is_lossless_and_valid_against_its_derived_schema(key: str
     assert encode(jsonform.from_json(type(msg), data)) == encode(msg)  # byte-identical replay
 
 
+@pytest.mark.parametrize("key, msg", sample_messages(), ids=lambda v: v if isinstance(v, str) else "")
+def test_the_fast_json_encoder_writes_what_the_plain_json_form_is(key: str, msg: Message) -> None:
+    assert json.loads(jsonform.to_json(msg)) == json.loads(json.dumps(jsonform.to_obj(msg), allow_nan=False))
+
+
 def test_json_form_writes_arrays_as_plottable_lists_and_its_schema_says_so() -> None:
     msg = TactileFrame(side="left", stamp_ns=1, seq=0, fsr_counts=np.arange(30, dtype=np.uint16))
     assert json.loads(jsonform.to_json(msg))["fsr_counts"][:3] == [0, 1, 2]
