@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 from bunny.human_hand import THUMB, open_hand
 from bunny.messages import Side
@@ -127,9 +128,10 @@ GRIP = _grip()
 
 
 def from_hand(side: Side, offset_m: list[float], fingers: np.ndarray,
-              R: np.ndarray = R_PALM_DOWN) -> Callable[[World], dict[Side, Goal]]:
-    """The robot hand moved by ``offset_m`` from where the operator sees it now."""
-    return lambda w: {side: Goal(w.ee(side)[:3, 3] + offset_m, R, fingers)}
+              R: np.ndarray | None = R_PALM_DOWN) -> Callable[[World], dict[Side, Goal]]:
+    """The robot hand moved by ``offset_m`` from where the operator sees it now, turned to ``R``
+    (``None``: as it is now)."""
+    return lambda w: {side: Goal(w.ee(side)[:3, 3] + offset_m, w.ee(side)[:3, :3] if R is None else R, fingers)}
 
 
 def carry_toy_to(point: Callable[[World], np.ndarray], side: Side, fingers: np.ndarray,
@@ -198,7 +200,10 @@ def _lift_steps() -> list[Step]:
     return [
         # (the palms' lower edge keeps the ee ~8 cm above the table: a lower goal is unreachable,
         # and the operator would learn a wrong correction from it)
-        Step("reach", squeeze(0.06, 0.035), move_s=3.0, tol_m=0.015),
+        # beside the carton, above its top first, then down: straight from rest, a hand turning
+        # palm in cut across the carton's top edge and tipped it over (2 of 7 trials)
+        Step("above", squeeze(0.08, 0.11), move_s=2.5, tol_m=0.02, hold_s=0.0),
+        Step("reach", squeeze(0.06, 0.035), move_s=1.5, tol_m=0.015),
         Step("squeeze", squeeze(-0.015, 0.035), move_s=1.5, tol_m=None, hold_s=0.5),
         Step("lift", both(0.0, 0.14), move_s=2.0, tol_m=None, hold_s=1.5, relative=True),
         Step("put down", both(0.0, -0.135), move_s=2.0, tol_m=None, hold_s=0.3, relative=True),
@@ -227,30 +232,52 @@ def _handover_layout(rng: np.random.Generator) -> Layout:
                              rng.uniform(-math.pi, math.pi))}
 
 
+def _toy_bottom(w: World) -> np.ndarray:
+    """The centre of the toy's flat bottom (world), where the toy stands however it leans."""
+    T = w.bodies["toy"]
+    return T[:3, 3] - TOY_HALF_HEIGHT_M * T[:3, 2]
+
+
+def _level_toy(w: World) -> dict[Side, Goal]:
+    """The right hand turned about the toy's centre so that the toy stands upright, as an operator
+    seeing it lean would: after the carry it leans 14-30 deg forward in the side grasp (its
+    bottom ~3.5 cm behind its centre), and a leaning toy let go on a palm falls off it."""
+    T = w.bodies["toy"]
+    axis = np.cross(T[:3, 2], [0.0, 0.0, 1.0])
+    angle = math.atan2(float(np.linalg.norm(axis)), float(T[2, 2]))
+    R_fix = pin.exp3(axis / max(float(np.linalg.norm(axis)), 1e-9) * angle)
+    T_ee = w.ee("right")
+    return {"right": Goal(T[:3, 3] + R_fix @ (T_ee[:3, 3] - T[:3, 3]), R_fix @ T_ee[:3, :3], GRIP)}
+
+
 def _handover_steps() -> list[Step]:
     R = R_PALM_IN["right"]
-    below = np.array([0.0, HANDOVER_LEFT_DY_M, -(TOY_HALF_HEIGHT_M + HANDOVER_GAP_M + PALM_FACE_M)])
+    below = np.array([0.0, HANDOVER_LEFT_DY_M, -(HANDOVER_GAP_M + PALM_FACE_M)])
+    # the left palm comes up with its thumb in the palm plane (swung out, it stands up under the
+    # toy's front and lifts it out of the right hand's grasp); it closes round the toy at the end
     cupped, caught = power_grasp(0.3), power_grasp(0.75)
+    cupped[THUMB] = 0.0
 
     def left(dz: float, fingers: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
-        return lambda w: {"left": Goal(w.pos("toy") + below + [0, 0, dz], R_PALM_UP_LEFT, fingers)}
+        return lambda w: {"left": Goal(_toy_bottom(w) + below + [0, 0, dz], R_PALM_UP_LEFT, fingers)}
 
     return [
         *_pick_steps(),
         Step("carry", carry_toy_to(lambda w: HANDOVER_TOY_M, "right", GRIP, R), move_s=5.0, tol_m=0.02),
+        Step("level", _level_toy, move_s=1.5, tol_m=0.02, hold_s=0.3),
         Step("offer", left(-0.08, cupped), move_s=3.0, tol_m=0.025),
         Step("under", left(0.0, cupped), move_s=1.5, tol_m=0.02, hold_s=0.3),
-        # the left fingers close round the toy's base while the right still holds it: an open palm
-        # let the tall toy tip off as it was let go
-        Step("catch", left(0.0, caught), move_s=0.8, tol_m=None, hold_s=0.4),
-        # the right hand opens with its thumb kept out of the palm (swinging it in would bend it
-        # across the toy and push it off the left palm)
-        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out(), R), move_s=0.8, tol_m=None, hold_s=1.0),
-        # sideways out of the fingers' reach first, slowly (fingers still touching drag the soft
-        # toy along), then up
-        Step("withdraw", from_hand("right", [0, -0.05, 0.0], open_thumb_out(), R), move_s=1.5, tol_m=None,
+        # the right hand opens with its thumb kept out of the palm, the toy standing on the left
+        # palm; then it backs off along its fingers (its thumb, swung out behind the toy, must
+        # clear it: sideways it dragged the toy over the left fingers, rising it caught the head),
+        # and only then moves aside and up
+        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out(), None), move_s=0.8, tol_m=None, hold_s=0.5),
+        Step("back off", from_hand("right", [-0.06, -0.01, 0.0], open_thumb_out(), None), move_s=1.0, tol_m=None,
+             hold_s=0.1),
+        Step("slide off", from_hand("right", [0, -0.06, 0.0], open_thumb_out(), None), move_s=1.2, tol_m=None,
              hold_s=0.2),
-        Step("clear", from_hand("right", [0, 0, 0.05], open_thumb_out(), R), move_s=1.0, tol_m=None, hold_s=0.2),
+        Step("clear", from_hand("right", [0, 0, 0.08], open_hand(), None), move_s=1.0, tol_m=None, hold_s=0.2),
+        Step("catch", left(0.0, caught), move_s=0.8, tol_m=None, hold_s=0.4),
         Step("hold", lambda w: {"left": Goal(w.ee("left")[:3, 3], R_PALM_UP_LEFT, caught)}, move_s=0.8,
              tol_m=None, hold_s=1.0),
     ]
