@@ -8,7 +8,7 @@ as base64 strings. Its JSON Schema is derived from the message model: the model'
 each array map replaced by a nested-array schema of the array's dtype and shape, ``$ref``s
 inlined (Foxglove reads flat schemas best).
 
-The form is lossless: dtypes and shapes are fixed by the model, Python writes floats with the
+The form is lossless: dtypes and shapes are fixed by the model, floats are written with the
 shortest repr that round-trips, and integers are exact, so ``from_json(cls, to_json(msg))``
 re-encodes to the very same msgpack bytes (tested). That is why no raw msgpack channel is needed.
 """
