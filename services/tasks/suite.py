@@ -243,9 +243,7 @@ def _level_toy(w: World) -> dict[Side, Goal]:
     seeing it lean would: after the carry it leans 14-30 deg forward in the side grasp (its
     bottom ~3.5 cm behind its centre), and a leaning toy let go on a palm falls off it."""
     T = w.bodies["toy"]
-    axis = np.cross(T[:3, 2], [0.0, 0.0, 1.0])
-    angle = math.atan2(float(np.linalg.norm(axis)), float(T[2, 2]))
-    R_fix = pin.exp3(axis / max(float(np.linalg.norm(axis)), 1e-9) * angle)
+    R_fix = pin.Quaternion.FromTwoVectors(T[:3, 2], np.array([0.0, 0.0, 1.0])).matrix()  # toy axis -> up
     T_ee = w.ee("right")
     return {"right": Goal(T[:3, 3] + R_fix @ (T_ee[:3, 3] - T[:3, 3]), R_fix @ T_ee[:3, :3], GRIP)}
 
