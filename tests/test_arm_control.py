@@ -702,3 +702,38 @@ def test_the_cache_key_follows_the_objective_itself() -> None:
     assert a.fingerprint() == b.fingerprint()
     c = build_problem(models.fine, models.coarse, ProblemSpec("left", True, True, False, n_other=spec.n_other))
     assert c.fingerprint() != a.fingerprint()
+
+
+# ----------------------------------------------------------------------------- goal speed
+def test_goal_speed_caps_how_far_each_frame_aims_but_the_arm_still_arrives() -> None:
+    ctl = ArmController("left", fast_config(solver={"codegen": False, "goal_speed_m_s": 0.2,
+                                                    "goal_rot_speed_rad_s": 0.5}))
+    fk = ctl.models.fine.T_world_ee
+    T = fk(Q_HOME)
+    T[:3, 3] += [0.06, -0.04, 0.03]
+    T[:3, :3] = T[:3, :3] @ rot("x", 0.3)
+    q, errors = Q_HOME.copy(), []
+    for _ in range(90):
+        st = ctl.step(q, T, dt_s=DT)
+        before, after = fk(q), fk(st.q_rad)
+        assert np.linalg.norm(after[:3, 3] - before[:3, 3]) <= 0.2 * DT + 1e-4
+        assert rotation_angle(before[:3, :3].T @ after[:3, :3]) <= 0.5 * DT + 1e-3
+        assert st.pos_err_m == pytest.approx(np.linalg.norm(after[:3, 3] - T[:3, 3]))  # (to the target itself)
+        q = st.q_rad
+        errors.append(st.pos_err_m)
+    assert errors[-1] < 1e-3 and errors[0] > 0.07
+
+
+def test_within_a_hinges_reach_the_goal_is_the_target_itself() -> None:
+    """(A goal a few millimetres off pulls too weakly to work the arm past a hinge.)"""
+    capped, free = (ArmController("left", fast_config(solver={"codegen": False, "goal_speed_m_s": v,
+                                                             "goal_rot_speed_rad_s": None}))
+                    for v in (0.05, None))
+    fk = capped.models.fine.T_world_ee
+    q_low = np.array([0.0, 0.27, 0.0, 0.9, 0.0, 1.2, 0.0])  # the hand 1 cm over the table
+    assert capped.checks(q_low, None)[1] > 0 and capped.checks(Q_HOME, None)[1] == 0
+    for q, same in ((q_low, True), (Q_HOME, False)):
+        T = fk(q)
+        T[:3, 3] += [0.05, 0.03, 0.04]
+        a, b = capped.step(q, T, dt_s=DT).q_rad, free.step(q, T, dt_s=DT).q_rad
+        assert np.allclose(a, b) == same

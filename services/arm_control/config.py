@@ -87,6 +87,8 @@ class SolverConfig(_Strict):
     dls_rot_weight_m: float = Field(default=0.1, gt=0, description="dls: metres one radian of orientation error counts as")
     codegen: bool = Field(default=True, description="generate C and compile it once (cached): gauss_newton the whole solver, ipopt its callbacks; no compiler: uncompiled")
     background_build: bool = Field(default=True, description="a solver not yet in the cache is compiled in a background thread while the uncompiled one runs (false: start once it is compiled)")
+    goal_speed_m_s: float | None = Field(default=0.25, gt=0, description="in free space (no hinge active), each frame's goal is the pose on the way from the current ee to the target no further than this speed allows [m/s] (None: no cap)")
+    goal_rot_speed_rad_s: float | None = Field(default=0.8, gt=0, description="… and this turning speed [rad/s] (the smaller fraction of the way applies to both)")
     max_iter: int = Field(default=10, ge=1, le=200)
     tol: float = Field(default=1e-6, gt=0)
     cache_dir: str | None = Field(default=None, description="compiled solvers (default $BUNNY_CACHE_DIR/arm-control or ~/.cache/bunny/arm-control)")

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bunny.frames import rotation_angle
+from bunny.frames import rotation_angle, slerp
 from bunny.robots import Side
 
 from .checks import Measure
@@ -226,7 +226,10 @@ class ArmController:
                    "d_act_hand_m": self._act_hand_m,
                    "lambda_sin": s.manipulability_lambda, "paper_pos": w.paper_pos_per_m,
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
-        p = pack_params(q_prev=q_prev, T_target=T, scalars=scalars,
+        # (in free space only: near a hinge, a goal a few millimetres off would pull too weakly
+        # to work the arm past it, and it stalled there in the pour task)
+        T_goal = self._goal(T_prev, T, dt_s) if active_prev == 0 else T
+        p = pack_params(q_prev=q_prev, T_target=T_goal, scalars=scalars,
                         other_spheres=other_coarse if self.spec.n_other else None, n_other=self.spec.n_other)
         q0 = np.clip(q_prev, lo, hi)
         out = self.solver.solve(q0, lo, hi, p)
@@ -251,6 +254,28 @@ class ArmController:
         pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
         rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
         return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected)
+
+    def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float) -> np.ndarray:
+        """This frame's goal: the target, or the pose that fraction of the way to it from
+        ``T_now`` (position and rotation alike, so the hand keeps the operator's coordination)
+        which the goal speeds allow. A target beyond one frame's joint bounds otherwise gets a
+        box-constrained best fit every frame, whose joints run at their caps in whatever
+        direction cuts the residual (a longer joint path, with self-motion)."""
+        sc = self.config.solver
+        dt = min(max(dt_s, 0.0), self.config.safety.dt_max_s)
+        alpha = 1.0
+        if sc.goal_speed_m_s is not None:
+            d = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3]))
+            alpha = min(alpha, sc.goal_speed_m_s * dt / d) if d > 0 else alpha
+        if sc.goal_rot_speed_rad_s is not None:
+            angle = rotation_angle(T_now[:3, :3].T @ T[:3, :3])
+            alpha = min(alpha, sc.goal_rot_speed_rad_s * dt / angle) if angle > 0 else alpha
+        if alpha >= 1.0:
+            return T
+        G = np.eye(4)
+        G[:3, 3] = T_now[:3, 3] + alpha * (T[:3, 3] - T_now[:3, 3])
+        G[:3, :3] = slerp(T_now[:3, :3], T[:3, :3], alpha)
+        return G
 
     def _dls_step(self, q_prev: np.ndarray, T: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                   other_fine: np.ndarray | None) -> ArmStep:
