@@ -59,7 +59,7 @@ class Safety(_Strict):
     activation_m: float = Field(default=0.05, gt=0, description="hinge starts this far beyond the margin [m]")
     # Two hands pass or hold one object: the hand's coarse cost spheres (up to 7 cm) would hold it
     # ~12 cm from the other arm, so its hinge is shorter, none between the hands (filter: this floor).
-    hand_margin_m: float = Field(default=0.01, ge=0, description="min surface distance between the two hands' fine spheres [m]")
+    hand_margin_m: float = Field(default=0.015, ge=0, description="min surface distance between the two hands' fine spheres [m]")
     hand_activation_m: float = Field(default=0.01, gt=0, description="hinge of a hand with the other arm's links starts this far beyond margin_m [m]")
     # Grasping happens at the table: a wide hinge there would hold the hand centimetres above it.
     env_margin_m: float = Field(default=0.005, ge=0, description="min surface distance of any moving sphere to table, pedestal, floor [m]")
