@@ -322,8 +322,10 @@ def _build(fn: ca.Function, folder: Path, lib: Path,
     source(fn, src)
     # The compiler and the atomic rename (a reader never sees a half-written library) run in a
     # session of their own: when the service stops (a trial's end, a restart) before a ~minute
-    # build is done, it still finishes and the next start finds the library.
-    script = '"$0" -O2 -fPIC -shared -o "$1" "$2" -lm && mv -f "$1" "$3"; rc=$?; rm -f "$2"; exit $rc'
+    # build is done, it still finishes and the next start finds the library. The library lands
+    # last, after the source is removed, so its appearing means the build has cleaned up.
+    script = ('"$0" -O2 -fPIC -shared -o "$1" "$2" -lm; rc=$?; rm -f "$2"; '
+              'if [ $rc -eq 0 ]; then mv -f "$1" "$3"; else rm -f "$1"; exit $rc; fi')
     proc = subprocess.run(["sh", "-c", script, cc, str(tmp), str(src), str(lib)], capture_output=True,
                           text=True, check=False, start_new_session=True)
     if proc.returncode != 0:
