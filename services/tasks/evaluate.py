@@ -262,10 +262,13 @@ class Pipeline:
         status = self._request(keys.rpc("recorder", "episode"), EpisodeRequest(action="stop", success=success),
                                EpisodeStatus, timeout_s=RECORDER_TIMEOUT_S)
         time.sleep(1.1)  # one more stats period: counters up to the end of the trial
+        # Counted before the episode is read back: reading it takes seconds of this process's
+        # CPU, which starves the simulated Vision Pro's stream, and arm-control then holds (the
+        # pour's holds were mostly these, after its episode had ended).
+        clamped, holds, backoffs = (int(n) for n in self.trace.safety_counts() - counts0)
         with self.trace.lock:
             q = {s: list(v) for s, v in self.trace.q.items()}
         row = episode_row(Path(status.path))
-        clamped, holds, backoffs = (int(n) for n in self.trace.safety_counts() - counts0)
         return TrialResult(task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len,
                            row.delta_qpos_rad, clamped, holds, backoffs, _sphere_check().min_m(q),
                            list(op.step_log), status.path)
