@@ -425,7 +425,8 @@ def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None
 
     monkeypatch.setattr(ctl_mod, "_SOLVERS", {})
     monkeypatch.setattr(solver_mod, "_compiler", lambda: None)
-    over = {"terms": {"collision": False, "environment": False, "singularity": False}}
+    over = {"terms": {"collision": False, "environment": False, "singularity": False},
+            "weights": {"smooth_per_rad2": 0.0}}  # (the optimum is then the target itself)
     ctl = ArmController("left", ArmControlConfig.model_validate(
         {**over, "solver": {"kind": "ipopt", "codegen": True, "cache_dir": str(tmp_path)}}))
     assert not ctl.solver.compiled and not list(tmp_path.iterdir())
@@ -737,3 +738,20 @@ def test_within_a_hinges_reach_the_goal_is_the_target_itself() -> None:
         T[:3, 3] += [0.05, 0.03, 0.04]
         a, b = capped.step(q, T, dt_s=DT).q_rad, free.step(q, T, dt_s=DT).q_rad
         assert np.allclose(a, b) == same
+
+
+# ----------------------------------------------------------------------------- damping
+def test_near_the_aligned_wrist_the_arm_goes_the_short_way_instead_of_spinning_joints_5_and_7() -> None:
+    """With joint 6 near zero, joints 5 and 7 line up and counter-rotating them barely moves the
+    hand; an undamped solve spins them (in the lift-box reach, ~π each) where a short way exists.
+    The smoothing weight damps that as DLS's damping does."""
+    ctl = ArmController("left", fast_config())
+    q0 = np.array([0.0, -0.3, 0.0, 0.9, 0.0, 0.06, 0.0])  # joint 6 at 0.06 rad
+    T = ctl.models.fine.T_world_ee(np.array([0.0, -0.3, 0.0, 0.9, 1.0, -0.3, -1.0]))
+    q, path_rad = q0.copy(), 0.0
+    for _ in range(200):
+        st = ctl.step(q, T, dt_s=DT)
+        path_rad += float(np.abs(st.q_rad - q).sum())
+        q = st.q_rad
+    assert st.pos_err_m < 1e-3 and st.rot_err_rad < 1e-2
+    assert path_rad < 1.25 * float(np.abs(q - q0).sum())  # (undamped, 0.01 /rad²: 1.8 ×)

@@ -31,7 +31,7 @@ class Weights(_Strict):
 
     pos_per_m2: float = Field(default=1000.0, ge=0, description="w_pos [1/m²]: 1 cm error costs 0.1")
     rot_per_rad2: float = Field(default=100.0, ge=0, description="w_rot [1/rad²]: 0.1 rad (5.7°) costs 1 (≈ 3 cm)")
-    smooth_per_rad2: float = Field(default=0.01, ge=0, description="w_smooth [1/rad²] on q − q_prev")
+    smooth_per_rad2: float = Field(default=2.5, ge=0, description="w_smooth [1/rad²] on q − q_prev: damping, as DLS's λ² = 0.05² m²/rad² is at w_pos (2.5 = 1000 × 0.0025)")
     col_per_m2: float = Field(default=1.0e4, ge=0, description="w_col [1/m²] on sphere-pair hinge depth")
     env_per_m2: float = Field(default=1.0e4, ge=0, description="w_env [1/m²] on sphere-obstacle hinge depth")
     sin: float = Field(default=10.0, ge=0, description="w_sin [1] on the manipulability hinge (0 … 1)")
