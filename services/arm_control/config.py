@@ -72,6 +72,7 @@ class Safety(_Strict):
     dt_s: float = Field(default=1 / 90, gt=0, le=0.1, description="nominal tick [s] (one hand-tracking frame)")
     dt_max_s: float = Field(default=1 / 30, gt=0, le=0.2, description="a longer gap between frames still moves only v_max·dt_max [s]")
     limit_inset_rad: float = Field(default=0.01, ge=0, description="stay this far inside the model's joint limits [rad]")
+    plan_speed_fraction: float = Field(default=0.85, gt=0, le=1, description="steps are bounded by this share of v_max: the robot-driver flags a command faster than v_max by its arrival, and commands arrive with jitter (the baseline, as the public code: 1)")
     startup_speed_scale: float = Field(default=1 / 3, gt=0, le=1, description="v_max factor until the arm has reached the operator")
     reached_pos_m: float = Field(default=0.02, gt=0, description="start-up ends when within this position error [m] …")
     reached_rot_rad: float = Field(default=0.1, gt=0, description="… and this orientation error [rad]")

@@ -193,7 +193,7 @@ class ArmController:
 
     def bounds(self, q_prev: np.ndarray, dt_s: float, startup: bool) -> tuple[np.ndarray, np.ndarray]:
         s = self.config.safety
-        dq = self.v_max * min(max(dt_s, 0.0), s.dt_max_s) * (s.startup_speed_scale if startup else 1.0)
+        dq = s.plan_speed_fraction * self.v_max * min(max(dt_s, 0.0), s.dt_max_s) * (s.startup_speed_scale if startup else 1.0)
         lo = np.clip(self.q_lo, q_prev - dq, q_prev + dq)
         hi = np.clip(self.q_hi, q_prev - dq, q_prev + dq)
         return lo, hi

@@ -64,7 +64,7 @@ from .suite import SUCCESS_HOLD_S, TASKS, Task
 SYSTEMS: dict[str, dict[str, tuple[str, ...]]] = {
     "ours": {"arm-control": (), "hand-retarget": ()},
     "baseline": {"arm-control": ("solver.kind=dls", "terms.collision=false", "terms.environment=false",
-                                 "terms.singularity=false"),
+                                 "terms.singularity=false", "safety.plan_speed_fraction=1"),
                  "hand-retarget": ("variant=free",)},
 }
 SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "recorder", "pose-bridge")
