@@ -263,8 +263,8 @@ class Pipeline:
                                EpisodeStatus, timeout_s=RECORDER_TIMEOUT_S)
         time.sleep(1.1)  # one more stats period: counters up to the end of the trial
         # Counted before the episode is read back: reading it takes seconds of this process's
-        # CPU, which starves the simulated Vision Pro's stream, and arm-control then holds (the
-        # pour's holds were mostly these, after its episode had ended).
+        # CPU, which starves the simulated Vision Pro's stream, and arm-control then holds (every
+        # hold in the tables before this was one of these, after its episode had ended).
         clamped, holds, backoffs = (int(n) for n in self.trace.safety_counts() - counts0)
         with self.trace.lock:
             q = {s: list(v) for s, v in self.trace.q.items()}
