@@ -191,9 +191,13 @@ class ArmController:
             return False
         return True
 
+    def _tick_s(self, dt_s: float) -> float:
+        """The time a step may use: since the last command, capped at ``dt_max_s``."""
+        return min(max(dt_s, 0.0), self.config.safety.dt_max_s)
+
     def bounds(self, q_prev: np.ndarray, dt_s: float, startup: bool) -> tuple[np.ndarray, np.ndarray]:
         s = self.config.safety
-        dq = s.plan_speed_fraction * self.v_max * min(max(dt_s, 0.0), s.dt_max_s) * (s.startup_speed_scale if startup else 1.0)
+        dq = s.plan_speed_fraction * self.v_max * self._tick_s(dt_s) * (s.startup_speed_scale if startup else 1.0)
         lo = np.clip(self.q_lo, q_prev - dq, q_prev + dq)
         hi = np.clip(self.q_hi, q_prev - dq, q_prev + dq)
         return lo, hi
@@ -262,7 +266,7 @@ class ArmController:
         box-constrained best fit every frame, whose joints run at their caps in whatever
         direction cuts the residual (a longer joint path, with self-motion)."""
         sc = self.config.solver
-        dt = min(max(dt_s, 0.0), self.config.safety.dt_max_s)
+        dt = self._tick_s(dt_s)
         alpha = 1.0
         if sc.goal_speed_m_s is not None:
             d = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3]))
