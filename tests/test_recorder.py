@@ -272,6 +272,12 @@ def png(value: int) -> bytes:
     return buf.getvalue()
 
 
+def synthesised_written(writer) -> int:  # type: ignore[no-untyped-def]
+    """Messages of the synthesised streams written so far (not the recorder's own status, which
+    is recorded too: counting it, the wait could end while the last camera frames were in flight)."""
+    return sum(st.written for key, st in writer.keys.items() if key != keys.RECORDER_STATUS)
+
+
 def synthesise_episode(bus, duration_s: float = 3.0) -> int:  # type: ignore[no-untyped-def]
     """Publish a sim episode with known signals through the bus (stamps synthetic, exact).
 
@@ -317,7 +323,7 @@ def sim_episode(recorder) -> Path:  # type: ignore[no-untyped-def]
     st = request(bus, "start", task="sim")
     sent = synthesise_episode(bus)
     writer = svc.service.episodes.episode.writer
-    wait_for(lambda: writer.messages >= sent, timeout_s=20, what="every message written")
+    wait_for(lambda: synthesised_written(writer) >= sent, timeout_s=20, what="every message written")
     request(bus, "stop", success=True)
     return Path(st.path)
 
@@ -372,7 +378,7 @@ def test_record_export_report_and_recover_commands(recorder, tmp_path: Path, cap
     assert record_cli([*connect, "start", "--task", "again"]) == 1  # refused: already recording
     bus = router.client("sim")
     sent = synthesise_episode(bus, duration_s=1.0)
-    wait_for(lambda: svc.service.episodes.episode.writer.messages >= sent, what="messages written")
+    wait_for(lambda: synthesised_written(svc.service.episodes.episode.writer) >= sent, what="messages written")
     assert record_cli([*connect, "mark", "--success"]) == 0
     assert record_cli([*connect, "stop"]) == 0
     assert record_cli([*connect, "status"]) == 0
