@@ -22,6 +22,14 @@ x-bunny: &bunny
     ZENOH_CONFIG: /etc/bunny/zenoh/client.json5
     BUNNY_LOG_FORMAT: json
 
+# The control path runs real-time (SCHED_RR at BUNNY_SCHEDULING__PRIORITY, bunny_services.up.REALTIME;
+# deploy/README.md): the service sets it itself at start, which needs this capability and limit.
+# On a host without spare cores set BUNNY_SCHEDULING__POLICY to normal, or the rest starves.
+x-realtime: &realtime
+  cap_add: [SYS_NICE]
+  ulimits:
+    rtprio: 30
+
 services:
   router:
     image: eclipse/zenoh:1.10.2   # = the eclipse-zenoh wheel (pyproject.toml); checked by tests
@@ -41,10 +49,12 @@ services:
       start_period: 5s
 
   robot-driver:
-    <<: *bunny
+    <<: [*bunny, *realtime]
     command: ["robot-driver"]
     environment:
       <<: *bunny-env
+      BUNNY_SCHEDULING__POLICY: rr
+      BUNNY_SCHEDULING__PRIORITY: "30"
       BUNNY_BACKEND: ${BUNNY_ROBOT_BACKEND:-mujoco}    # hardware: the xArm7s + Ability hands
       BUNNY_SIM__VIEWER: "false"
       BUNNY_XARM__IP__LEFT: ${BUNNY_XARM_LEFT_IP:-192.168.1.208}
@@ -63,10 +73,12 @@ services:
       start_period: 30s
 
   haptics-driver:
-    <<: *bunny
+    <<: [*bunny, *realtime]
     command: ["haptics-driver"]
     environment:
       <<: *bunny-env
+      BUNNY_SCHEDULING__POLICY: rr
+      BUNNY_SCHEDULING__PRIORITY: "15"
       # null: no glove board, commands are only published; set the *_PORT variables to
       # /dev/bunny-glove-left|right and the *_DEV ones to the Arduinos' devices on the host.
       BUNNY_BOARDS__LEFT__PORT: ${BUNNY_GLOVE_LEFT_PORT:-null}
@@ -84,10 +96,12 @@ services:
              "--set", "instance=healthcheck-haptics-driver", "--log-level", "warning"]
 
   pose-bridge:
-    <<: *bunny
+    <<: [*bunny, *realtime]
     command: ["pose-bridge"]
     environment:
       <<: *bunny-env
+      BUNNY_SCHEDULING__POLICY: rr
+      BUNNY_SCHEDULING__PRIORITY: "20"
       BUNNY_HOST: ${VISIONPRO_HOST:-visionpro-sim}    # the Vision Pro's address (the app shows it)
     healthcheck:
       <<: *health
@@ -105,16 +119,24 @@ services:
       start_period: 10s
 
   hand-retarget:
-    <<: *bunny
+    <<: [*bunny, *realtime]
     command: ["hand-retarget"]
+    environment:
+      <<: *bunny-env
+      BUNNY_SCHEDULING__POLICY: rr
+      BUNNY_SCHEDULING__PRIORITY: "20"
     healthcheck:
       <<: *health
       test: ["CMD", "bunny", "monitor", "--set", "duration_s=3", "--set", "expect=[hand-retarget]",
              "--set", "instance=healthcheck-hand-retarget", "--log-level", "warning"]
 
   arm-control:
-    <<: *bunny
+    <<: [*bunny, *realtime]
     command: ["arm-control"]
+    environment:
+      <<: *bunny-env
+      BUNNY_SCHEDULING__POLICY: rr
+      BUNNY_SCHEDULING__PRIORITY: "20"
     volumes:
       - ./zenoh:/etc/bunny/zenoh:ro
       - solver-cache:/var/cache/bunny  # the compiled solvers: ~50 s of gcc per arm, once

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from bunny import keys
-from bunny.bus import Bus, BusConfig, Received
+from bunny.bus import Bus, BusConfig, Received, RequestError
 from bunny.messages import (
     SIDES,
     ArmJointCommand,
@@ -38,6 +38,7 @@ from bunny.messages import (
     Message,
     ServiceStats,
 )
+from bunny.sched import process_scheduling
 from bunny.testing import free_tcp_port
 from bunny_services.up import NICE, ProcessSpec, RestartPolicy, Supervisor, parse_sets, stack
 
@@ -76,6 +77,11 @@ class Trace:
     def on_stats(self, r: Received[ServiceStats]) -> None:
         with self.lock:
             self.stats[r.msg.service] = r.msg
+
+    def running(self) -> set[str]:
+        """The services whose latest stats say they are running (or degraded, working)."""
+        with self.lock:
+            return {name for name, st in self.stats.items() if st.state in ("running", "degraded")}
 
     def rates(self) -> dict[str, float]:
         with self.lock:
@@ -129,7 +135,7 @@ def _pct(xs: list[float], q: float) -> float | None:
 
 
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
-        sets: dict[str, list[str]] | None = None) -> dict[str, Any]:
+        sets: dict[str, list[str]] | None = None, realtime: bool = False) -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
@@ -145,12 +151,12 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     }
     extra = sets or {}
     services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True,
-                     sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}})
+                     sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}}, realtime=realtime)
     haptics = next(i for i, s in enumerate(services) if s.name == "haptics-driver")
     specs = [
         *services[:haptics], *boards, *services[haptics:],  # the gloves' serial links exist before the driver opens them
         ProcessSpec("visionpro-sim", (sys.executable, "-m", "bunny_services.cli", "visionpro-sim",
-                                      "--port", str(avp_port), "--script", script, "--loop")),
+                                      "--port", str(avp_port), "--script", script, "--loop"), stdout_to_stderr=True),
     ]
     say(f"starting {len(specs)} processes through router {endpoint}"
         + ("" if boards else " (no emulated glove: needs a checkout's firmware/ and the AVR toolchain)"))
@@ -167,7 +173,9 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
             bus.subscribe(keys.ALL_STATS, ServiceStats, trace.on_stats)
             wanted = {n for n in SERVICES if n != "visionpro-sim"}
             deadline = time.monotonic() + 90
-            while not wanted <= alive and time.monotonic() < deadline:
+            # running, not only alive: a service's token is up while it still starts (arm-control
+            # builds its solvers then), and the teleoperation window should not wait for it
+            while not (wanted <= alive and wanted <= trace.running()) and time.monotonic() < deadline:
                 sup.poll()
                 time.sleep(0.1)
             summary["startup_s"] = round(time.monotonic() - t_start, 2)
@@ -189,9 +197,17 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
             say("")
             cpu = {name: round(100 * (_cpu_s(pid) - cpu0.get(name, 0.0)) / elapsed, 1)
                    for name, pid in sup.pids().items()}
-            final = bus.request(keys.rpc("recorder", "episode"), EpisodeRequest(action="stop", success=None),
-                                EpisodeStatus, timeout_s=10)
+            summary["scheduling"] = {name: process_scheduling(pid) for name, pid in sup.pids().items() if pid}
+            final: EpisodeStatus | None = None
+            try:
+                final = bus.request(keys.rpc("recorder", "episode"), EpisodeRequest(action="stop", success=None),
+                                    EpisodeStatus, timeout_s=10)
+            except RequestError as exc:  # the run's measurements still stand; the recording is unknown
+                summary["error"] = f"the recorder did not confirm the episode: {exc}"
             summary.update(_summarise(trace, cpu, final, sup.restarts()))
+    except RequestError as exc:  # a service that does not answer (starved, crashed): reported, not raised
+        summary["error"] = str(exc)
+        say(f"error: {exc}")
     finally:
         summary["exit_codes"] = sup.stop()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -199,13 +215,16 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     return summary
 
 
-def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus, restarts: dict[str, int]) -> dict[str, Any]:
+def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
+               restarts: dict[str, int]) -> dict[str, Any]:
     arm, hand = trace.latencies_ms("arm"), trace.latencies_ms("hand")
-    stats = trace.stats
-    g = {name: s.gauges for name, s in stats.items()}
-    c = {name: s.counters for name, s in stats.items()}
-    frames = len(trace.frame_rx_ns)
-    reached = {path: len({seq for s in SIDES for seq in trace.applied_ns[f"{path}/{s}"]}) for path in ("arm", "hand")}
+    with trace.lock:  # the bus's threads still write: messages flow until the services stop
+        stats = dict(trace.stats)
+        frames = len(trace.frame_rx_ns)
+        reached = {path: len({seq for s in SIDES for seq in trace.applied_ns[f"{path}/{s}"]}) for path in ("arm", "hand")}
+        haptic = {s: trace.counts.get(keys.haptic_command(s), 0) for s in SIDES}
+    g = {name: st.gauges for name, st in stats.items()}
+    c = {name: st.counters for name, st in stats.items()}
     return {
         "rates_hz": {k: round(v, 1) for k, v in trace.rates().items()},
         "latency_ms": {path: {"p50": _pct(x, 50), "p99": _pct(x, 99), "n": len(x)} for path, x in
@@ -226,7 +245,7 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus, restar
                          "min_sphere_dist_mm": 1000 * g.get("arm-control", {}).get(f"{s}/min_sphere_dist_m", float("nan")),
                          "sigma_min": g.get("arm-control", {}).get(f"{s}/sigma_min")} for s in SIDES},
         "arm_engaged": bool(g.get("arm-control", {}).get("engaged", 0.0)),
-        "haptic_frames": {s: trace.counts.get(keys.haptic_command(s), 0) for s in SIDES},
+        "haptic_frames": haptic,
         "glove_boards": {s: {"connected": g.get("haptics-driver", {}).get(f"board_connected/{s}"),
                              "frames_bad": g.get("haptics-driver", {}).get(f"board_frames_bad/{s}")} for s in SIDES},
         "rejections": {name: {k: v for k, v in cs.items() if k.startswith(("rejected", "callback_error"))}
@@ -234,7 +253,8 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus, restar
         "cpu_percent": cpu,
         "restarts": restarts,
         "recording": {"path": final.path, "messages": final.messages, "dropped": final.dropped,
-                      "bytes": final.bytes_written},
+                      "bytes": final.bytes_written} if final is not None else
+                     {"path": None, "messages": 0, "dropped": None, "bytes": 0},
     }
 
 
@@ -242,7 +262,7 @@ def _ok(s: dict[str, Any]) -> bool:
     """The pipeline did its job: every service up, most new poses reached the hands and arm
     commands reached the arms (they engage only after the operator's hands held still), nothing
     lost by the recorder, every process stopped cleanly."""
-    if "latency_ms" not in s:
+    if "latency_ms" not in s or "error" in s:
         return False
     frames = max(1, s["frames"])
     return (set(SERVICES) - {"visionpro-sim"} <= set(s["alive"])
@@ -258,6 +278,9 @@ def _fmt(x: float | None, unit: str = "") -> str:
 
 def _print(s: dict[str, Any]) -> None:
     print("\n=== bunny demo summary ===")
+    if "latency_ms" not in s:
+        print(f"pipeline          FAILED: {s.get('error', 'no summary')}; exit codes {s.get('exit_codes')}")
+        return
     print(f"operator script   {s['script']} (simulated Vision Pro), router {s['router']}, "
           f"start-up {s.get('startup_s', '-')} s")
     print("streams (Hz)      " + "\n                  ".join(f"{k:<36} {v:7.1f}" for k, v in s["rates_hz"].items()))
@@ -276,6 +299,8 @@ def _print(s: dict[str, Any]) -> None:
           + ("; ".join(f"{k}: connected={v['connected']}" for k, v in s["glove_boards"].items())
              if s["emulated_glove"] else "none (needs a checkout's firmware/ and the AVR toolchain: bash firmware/ci.sh)"))
     print(f"cpu (% of a core) {s['cpu_percent']}")
+    print("scheduling        " + ", ".join(f"{name} {'/'.join(f'{n}×{p}' for p, n in threads.items())}"
+                                           for name, threads in s.get("scheduling", {}).items()))
     if any(s["rejections"].values()):
         print(f"rejections        {s['rejections']}")
     rec = s["recording"]
@@ -283,7 +308,7 @@ def _print(s: dict[str, Any]) -> None:
           f"{rec['bytes'] / 2**20:.1f} MiB)")
     print("                  open it in Foxglove (File > Open local file) with the layout deploy/foxglove/layout.json")
     print(f"processes         exit codes {s['exit_codes']}, restarts {s['restarts']}")
-    print(f"pipeline          {'OK' if s['ok'] else 'FAILED'}")
+    print(f"pipeline          {'OK' if s['ok'] else 'FAILED'}" + (f": {s['error']}" if "error" in s else ""))
 
 
 def cli(argv: list[str] | None = None) -> int:
@@ -294,8 +319,11 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--set-for", action="append", default=[], metavar="SERVICE:KEY=VALUE",
                         help="a setting for one service, e.g. robot-driver:control_hz=500")
+    parser.add_argument("--realtime", action="store_true",
+                        help="the control path at real-time priority, as `bunny up --realtime` (needs spare cores)")
     args = parser.parse_args(argv)
-    summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for))
+    summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for),
+                  realtime=args.realtime)
     if args.json:
         print(json.dumps(summary, default=str))
     else:

@@ -26,6 +26,13 @@ log = logging.getLogger("bunny.up")
 #: Start order: the router first, the robot before anything that commands it.
 STACK = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver", "recorder")
 
+#: ``--realtime``: SCHED_RR priorities of the control path (``bunny.sched``). The robot-driver,
+#: the safety layer, preempts everything; then the router, every hop's relay; then the motion
+#: path; then the touch feedback. The recorder stays normal: it buffers. The systemd units and
+#: docker-compose set the same.
+REALTIME: dict[str, int] = {"robot-driver": 30, "router": 25, "arm-control": 20, "hand-retarget": 20,
+                            "pose-bridge": 20, "haptics-driver": 15}
+
 
 @dataclass(frozen=True)
 class ProcessSpec:
@@ -38,6 +45,8 @@ class ProcessSpec:
     helper: bool = False
     #: Niceness added at start (see ``NICE``): > 0 yields the CPU to the services.
     nice: int = 0
+    #: Its stdout goes to stderr, with the logs: the caller's own stdout stays clean (``--json``).
+    stdout_to_stderr: bool = False
 
     @classmethod
     def bunny(cls, name: str, *args: str) -> ProcessSpec:
@@ -145,7 +154,8 @@ class Supervisor:
         helper = child.spec.helper
         child.proc = subprocess.Popen(child.spec.command, env=self._env,
                                       stdin=subprocess.PIPE if helper else None,
-                                      stdout=subprocess.DEVNULL if helper else None)
+                                      stdout=subprocess.DEVNULL if helper else
+                                      2 if child.spec.stdout_to_stderr else None)  # 2: our stderr's descriptor
         if child.spec.nice:
             # at once, before the child's interpreter starts threads (Linux niceness is per thread,
             # inherited by the threads it creates)
@@ -158,11 +168,14 @@ class Supervisor:
                  extra=fields(service=child.spec.name, pid=child.proc.pid))
 
 
-def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, list[str]]) -> list[ProcessSpec]:
-    """The processes of ``names`` (in STACK order), all joined to ``endpoint``."""
+def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, list[str]],
+          realtime: bool = False) -> list[ProcessSpec]:
+    """The processes of ``names`` (in STACK order), all joined to ``endpoint``; ``realtime``:
+    the control path at its ``REALTIME`` priority (a setting in ``sets`` still wins)."""
     specs = []
     for name in [n for n in STACK if n in names] + [n for n in names if n not in STACK]:
-        extra = [a for kv in sets.get(name, []) for a in ("--set", kv)]
+        rt = ["scheduling.policy=rr", f"scheduling.priority={REALTIME[name]}"] if realtime and name in REALTIME else []
+        extra = [a for kv in [*rt, *sets.get(name, [])] for a in ("--set", kv)]
         if name == "router":
             if router:
                 specs.append(ProcessSpec.bunny("router", "--listen", endpoint, *extra))
@@ -193,12 +206,15 @@ def cli(argv: list[str] | None = None) -> int:
                         help="extra commands to supervise, e.g. visionpro-sim, monitor")
     parser.add_argument("--set-for", action="append", default=[], metavar="SERVICE:KEY=VALUE",
                         help="a setting for one service, e.g. arm-control:solver.codegen=false")
+    parser.add_argument("--realtime", action="store_true",
+                        help="the control path at real-time priority (SCHED_RR; needs spare cores and the privilege)")
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
     args = parser.parse_args(argv)
     setup_logging("info", args.log_format)
     names = args.only.split(",") if args.only else list(STACK)
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
-    sup = Supervisor(stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for)))
+    sup = Supervisor(stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for),
+                           realtime=args.realtime))
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

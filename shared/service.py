@@ -44,6 +44,7 @@ from bunny.bus import BACKGROUND, Bus, BusConfig, BusError, Counters
 from bunny.logs import fields, setup_logging
 from bunny.loop import RateLoop
 from bunny.messages import ServiceStats
+from bunny.sched import Scheduling, apply_scheduling
 
 ENV_PREFIX = "BUNNY_"
 _KEY_CHUNK = re.compile(r"[^A-Za-z0-9_.-]")
@@ -64,6 +65,8 @@ class ServiceConfig(BaseModel):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = "text"
     stats_period_s: float = Field(default=1.0, gt=0)
+    scheduling: Scheduling = Field(default_factory=Scheduling, description="CPU scheduling of the process "
+                                   "(real-time for the control path; applied by the program, not in tests)")
 
 
 C = TypeVar("C", bound=ServiceConfig)
@@ -341,6 +344,8 @@ def main(cls: type[Service[Any]], argv: Sequence[str] | None = None,
         print(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), end="")
         return 0
     setup_logging(config.log_level, config.log_format)
+    # before any thread starts: the bus's and the service's threads inherit it
+    apply_scheduling(config.scheduling, logging.getLogger(f"bunny.{cls.name}"))
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -16,7 +16,7 @@ def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_p
                           "--set-for", "arm-control:solver.codegen=false",
                           "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=240)
     assert out.stdout.strip(), out.stderr[-3000:]
-    s = json.loads(out.stdout.strip().splitlines()[-1])
+    s = json.loads(out.stdout)  # --json: stdout is the one summary object, nothing else
     assert s["ok"], {k: s.get(k) for k in ("alive", "frames", "frames_reaching_robot", "recording", "exit_codes")}
     assert out.returncode == 0
     assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
@@ -26,6 +26,9 @@ def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_p
         assert s["latency_ms"][path]["n"] > 0 and s["latency_ms"][path]["p50"] > 0
     assert min(s["haptic_frames"].values()) > 0
     assert all(code in (0, -15) for code in s["exit_codes"].values())
+    # the default is normal scheduling (--realtime is a choice for machines with spare cores)
+    assert not any(p.startswith("rr") for threads in s["scheduling"].values() for p in threads)
+    assert sum(s["scheduling"]["arm-control"].values()) > 3
     with open(s["recording"]["path"], "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None

@@ -34,6 +34,7 @@ from bunny.bus import Bus, BusConfig
 from bunny.service import Service, ServiceConfig, load_config
 from bunny.testing import free_tcp_port
 from bunny_services.cli import SERVICES
+from bunny_services.up import REALTIME
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -167,6 +168,17 @@ def test_every_bunny_variable_is_a_real_setting_of_its_service(compose: dict[str
         env = {k: with_defaults(str(v)) for k, v in compose["services"][name]["environment"].items()}
         cfg = assert_valid_settings(name, env, "docker-compose.yml")
         assert cfg.bus.connect == ["tcp/router:7447"]
+
+
+def test_the_control_path_containers_run_real_time_at_bunny_ups_priorities(compose: dict[str, Any]) -> None:
+    for name in BUS_SERVICES:
+        svc = compose["services"][name]
+        cfg = assert_valid_settings(name, {k: with_defaults(str(v)) for k, v in svc["environment"].items()}, name)
+        if name in REALTIME:
+            assert (cfg.scheduling.policy, cfg.scheduling.priority) == ("rr", REALTIME[name]), name
+            assert "SYS_NICE" in svc["cap_add"] and svc["ulimits"]["rtprio"] >= REALTIME[name], name
+        else:
+            assert cfg.scheduling.policy == "normal" and "cap_add" not in svc, name  # the recorder buffers
 
 
 def test_a_misspelt_setting_is_caught() -> None:
@@ -320,6 +332,19 @@ def test_one_unit_per_service_with_restart_and_environment_files() -> None:
         assert _values(unit, "Service", "KillSignal") == ["SIGTERM"]
         assert int(_values(unit, "Service", "TimeoutStopSec")[0]) >= 5
         assert _values(unit, "Unit", "StartLimitBurst"), "restarts must be rate limited"
+
+
+def test_the_control_path_units_run_real_time_within_their_rtprio_limit() -> None:
+    for path in UNITS:
+        name = path.name.removeprefix("bunny-").removesuffix(".service")
+        unit = _unit(path)
+        env = dict(v.split("=", 1) for v in _values(unit, "Service", "Environment"))
+        cfg = assert_valid_settings(name, {k: v for k, v in env.items() if k.startswith("BUNNY_")}, path.name)
+        if name in REALTIME:
+            assert (cfg.scheduling.policy, cfg.scheduling.priority) == ("rr", REALTIME[name]), name
+            assert int(_values(unit, "Service", "LimitRTPRIO")[0]) >= REALTIME[name], name
+        else:
+            assert cfg.scheduling.policy == "normal" and not _values(unit, "Service", "LimitRTPRIO"), name
 
 
 def test_targets_want_their_units() -> None:
