@@ -20,8 +20,11 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
+import threading
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -88,3 +91,35 @@ def process_scheduling(pid: int) -> dict[str, int]:
         counts[name] = counts.get(name, 0) + 1
     return counts
 
+
+
+def lower_this_thread() -> None:
+    """The calling thread (and what it starts from now on) to normal priority: background work
+    of a real-time service, such as generating and compiling a solver, yields to everyone."""
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    if os.getpriority(os.PRIO_PROCESS, 0) < 0:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)  # (this thread's: Linux niceness is per thread)
+
+
+def run_at_normal_priority(command: Sequence[str], **kwargs: Any) -> subprocess.CompletedProcess[Any]:
+    """``subprocess.run`` with the child at normal priority, whatever the caller's: a real-time
+    service's compiler (a minute of gcc per arm solver) must not inherit ``SCHED_RR`` and hold
+    a core against everything else. The child is started from a helper thread that lowered its
+    own policy first (a fork copies the forking thread's; lowering needs no privilege)."""
+    result: list[subprocess.CompletedProcess[Any]] = []
+    error: list[BaseException] = []
+
+    def spawn() -> None:
+        try:
+            lower_this_thread()
+            result.append(subprocess.run(command, **kwargs))
+        except BaseException as exc:  # re-raised in the caller's thread
+            error.append(exc)
+
+    helper = threading.Thread(target=spawn, name="spawn-normal-priority")
+    helper.start()
+    helper.join()
+    if error:
+        raise error[0]
+    return result[0]

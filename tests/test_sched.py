@@ -6,11 +6,18 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 from pydantic import ValidationError
 
-from bunny.sched import Scheduling, apply_scheduling, process_scheduling
+from bunny.sched import (
+    Scheduling,
+    apply_scheduling,
+    lower_this_thread,
+    process_scheduling,
+    run_at_normal_priority,
+)
 from bunny.testing import free_tcp_port, wait_for
 from bunny_services.up import REALTIME, STACK, stack
 
@@ -95,3 +102,31 @@ def test_a_real_time_service_runs_every_thread_it_starts_at_its_priority() -> No
     finally:
         proc.terminate()
         assert proc.wait(10) == 0
+
+
+def test_a_real_time_services_compiler_and_builder_thread_run_at_normal_priority() -> None:
+    """A child forked by a real-time thread inherits its policy; one started through
+    ``run_at_normal_priority`` (arm-control's solver builds) does not, and errors still reach
+    the caller."""
+    if not _rt_permitted():
+        pytest.skip("this machine refuses real-time scheduling to this user")
+    probe = [sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"]
+    seen: dict[str, str] = {}
+
+    def real_time_thread() -> None:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(2))  # this thread only
+        seen["plain"] = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.strip()
+        seen["normal"] = run_at_normal_priority(probe, capture_output=True, text=True, check=True).stdout.strip()
+        seen["thread_after"] = str(os.sched_getscheduler(0))  # the caller keeps its own
+        try:
+            run_at_normal_priority([sys.executable, "-c", "raise SystemExit(3)"], check=True)
+        except subprocess.CalledProcessError as exc:
+            seen["error"] = str(exc.returncode)
+        lower_this_thread()  # a background build thread's first step
+        seen["lowered"] = str(os.sched_getscheduler(0))
+
+    t = threading.Thread(target=real_time_thread)
+    t.start()
+    t.join()
+    rr, other = str(os.SCHED_RR), str(os.SCHED_OTHER)
+    assert seen == {"plain": rr, "normal": other, "thread_after": rr, "error": "3", "lowered": other}

@@ -13,7 +13,6 @@ import fcntl
 import logging
 import os
 import shutil
-import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -22,6 +21,8 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
+from bunny.sched import lower_this_thread, run_at_normal_priority
 
 from .objective import Problem
 
@@ -140,6 +141,7 @@ class NlpSolver:
         self.compiled = True
 
     def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, Path], None]) -> None:
+        lower_this_thread()  # seconds of code generation: not at the service's real-time priority
         t0 = time.monotonic()
         try:
             self._use(compile_cached(self._solver, key, cache, source))
@@ -326,8 +328,8 @@ def _build(fn: ca.Function, folder: Path, lib: Path,
     # last, after the source is removed, so its appearing means the build has cleaned up.
     script = ('"$0" -O2 -fPIC -shared -o "$1" "$2" -lm; rc=$?; rm -f "$2"; '
               'if [ $rc -eq 0 ]; then mv -f "$1" "$3"; else rm -f "$1"; exit $rc; fi')
-    proc = subprocess.run(["sh", "-c", script, cc, str(tmp), str(src), str(lib)], capture_output=True,
-                          text=True, check=False, start_new_session=True)
+    proc = run_at_normal_priority(["sh", "-c", script, cc, str(tmp), str(src), str(lib)], capture_output=True,
+                                  text=True, check=False, start_new_session=True)
     if proc.returncode != 0:
         raise SolverBuildError(f"gcc failed on {src}: {proc.stderr[-2000:]}")
     log.info("compiled %s in %.1f s", lib, time.monotonic() - t0)
