@@ -233,6 +233,9 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
         "stages_ms": {f"{path}/{a}->{b}": _pct(trace.latencies_ms(path, until=b, since=a), 50)
                       for path in ("hand", "arm") for a, b in (("frame", "command"), ("command", "applied"))},
         "frames": frames,
+        # pose-bridge's own count (its stats of ~1 s before the end): the demo's subscriber, at
+        # normal priority, can miss frames that the real-time pipeline still carried
+        "frames_published": int(c.get("pose-bridge", {}).get(f"sent/{keys.HAND_FRAMES}", 0)),
         "frames_reaching_robot": reached,
         "solver_ms": {
             "arm-control": {s: (g.get("arm-control", {}).get(f"{s}/solve_ms_p50"),

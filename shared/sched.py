@@ -8,7 +8,7 @@ every thread the service creates afterwards (Zenoh's, the service loop's) inheri
 
 It is a deployment choice (``bunny up --realtime``, the systemd units, docker-compose), not a
 default: real-time processes take all the CPU they want, so the control path's demand (about
-1.4 cores with the simulated robot at the app's rates) must leave room for the rest, or the
+1.1 cores with the simulated robot at the app's rates) must leave room for the rest, or the
 recorder and the others starve. Real-time is best effort: without the privilege (root,
 ``CAP_SYS_NICE``, or an ``RLIMIT_RTPRIO`` at least the priority: systemd's ``LimitRTPRIO=``,
 docker's ``ulimits: rtprio``) the service warns and runs at normal priority. The kernel's

@@ -178,7 +178,7 @@ def test_the_control_path_containers_run_real_time_at_bunny_ups_priorities(compo
             assert (cfg.scheduling.policy, cfg.scheduling.priority) == ("rr", REALTIME[name]), name
             assert "SYS_NICE" in svc["cap_add"] and svc["ulimits"]["rtprio"] >= REALTIME[name], name
         else:
-            assert cfg.scheduling.policy == "normal" and "cap_add" not in svc, name  # the recorder buffers
+            assert cfg.scheduling.policy == "normal" and "cap_add" not in svc, name
 
 
 def test_a_misspelt_setting_is_caught() -> None:

@@ -62,7 +62,8 @@ def test_every_thread_of_a_process_is_counted_by_its_policy() -> None:
 def test_realtime_stack_puts_the_control_path_at_its_priorities_and_a_set_still_wins() -> None:
     specs = {s.name: s.command for s in stack("tcp/127.0.0.1:1", list(STACK), router=True, realtime=True,
                                                sets={"arm-control": ["scheduling.priority=5"]})}
-    assert REALTIME["robot-driver"] > REALTIME["router"] > REALTIME["arm-control"] > REALTIME["haptics-driver"]
+    assert REALTIME["robot-driver"] > REALTIME["arm-control"] > REALTIME["haptics-driver"]
+    assert "router" not in REALTIME and "recorder" not in REALTIME  # they batch and buffer
     for name, command in specs.items():
         settings = [command[i + 1] for i, a in enumerate(command) if a == "--set"]
         if name in REALTIME:
@@ -70,7 +71,7 @@ def test_realtime_stack_puts_the_control_path_at_its_priorities_and_a_set_still_
             want = 5 if name == "arm-control" else REALTIME[name]
             assert settings[-1] == f"scheduling.priority={want}"
         else:
-            assert not any(s.startswith("scheduling.") for s in settings), name  # the recorder buffers: normal
+            assert not any(s.startswith("scheduling.") for s in settings), name
     plain = stack("tcp/127.0.0.1:1", list(STACK), router=True, sets={})
     assert not any("scheduling.policy=rr" in s.command for s in plain)
 
