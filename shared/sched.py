@@ -61,9 +61,13 @@ def apply_scheduling(sched: Scheduling, log: logging.Logger) -> bool:
         else:
             os.sched_setscheduler(0, _POLICIES[sched.policy], os.sched_param(sched.priority))
     except OSError as exc:
-        log.warning("real-time scheduling (%s) refused: %s; running at normal priority "
-                    "(needs root, CAP_SYS_NICE or RLIMIT_RTPRIO >= %d: deploy/README.md)",
-                    sched.describe(), exc.strerror or exc, sched.priority)
+        if sched.policy == "normal":
+            log.warning("scheduling (%s) refused: %s; running at nice 0 (needs root, CAP_SYS_NICE or "
+                        "RLIMIT_NICE >= %d)", sched.describe(), exc.strerror or exc, 20 - sched.nice)
+        else:
+            log.warning("real-time scheduling (%s) refused: %s; running at normal priority "
+                        "(needs root, CAP_SYS_NICE or RLIMIT_RTPRIO >= %d: deploy/README.md)",
+                        sched.describe(), exc.strerror or exc, sched.priority)
         return False
     log.info("scheduling: %s", sched.describe())
     return True
@@ -71,8 +75,7 @@ def apply_scheduling(sched: Scheduling, log: logging.Logger) -> bool:
 
 def process_scheduling(pid: int) -> dict[str, int]:
     """How many threads of a running process have each policy: ``{"rr 10": 14, "normal": 1}``
-    (threads started before the policy was set, such as a BLAS pool, keep theirs); empty when
-    it cannot be read."""
+    (threads started before the policy was set keep theirs); empty when it cannot be read."""
     counts: dict[str, int] = {}
     try:
         tasks = list(Path(f"/proc/{pid}/task").iterdir())
@@ -90,7 +93,6 @@ def process_scheduling(pid: int) -> dict[str, int]:
             name = f"{_NAMES.get(policy, str(policy))} {rt_priority}"
         counts[name] = counts.get(name, 0) + 1
     return counts
-
 
 
 def lower_this_thread() -> None:

@@ -44,6 +44,10 @@ def test_a_refused_real_time_request_warns_and_the_service_runs_on(monkeypatch: 
     assert not apply_scheduling(Scheduling(policy="rr", priority=20), logging.getLogger("t"))
     assert "real-time scheduling (rr 20) refused: Operation not permitted" in caplog.text
     assert "RLIMIT_RTPRIO >= 20" in caplog.text
+    caplog.clear()
+    monkeypatch.setattr(os, "setpriority", refuse)
+    assert not apply_scheduling(Scheduling(nice=-5), logging.getLogger("t"))
+    assert "scheduling (normal nice -5) refused" in caplog.text and "RLIMIT_NICE >= 25" in caplog.text
 
 
 @pytest.mark.parametrize("bad", [{"policy": "idle"}, {"priority": 0}, {"priority": 100}, {"nice": -21}, {"x": 1}])
