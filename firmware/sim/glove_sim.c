@@ -32,6 +32,7 @@
 #include <time.h>
 #include <unistd.h>
 
+#include <simavr/avr_extint.h>
 #include <simavr/avr_uart.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
@@ -290,6 +291,11 @@ int main(int argc, char **argv) {
   avr->frequency = F_CPU_HZ;  // Arduino ELFs carry no .mmcu section
   avr_load_firmware(avr, &fw);
   avr->log = 0;
+  // Motor pin 3 is PD3 = INT1. While it is low (motor off), simavr's strict level triggering
+  // polls the pin every cycle for an interrupt the firmware never enables (EIMSK = 0), so the
+  // emulated AVR could not sleep between events: ~60 % of a core per board instead of ~2 %.
+  // Without it a held-low pin raises the (disabled) flag once, on the edge.
+  for (uint8_t i = 0; i < 2; i++) avr_extint_set_strict_lvl_trig(avr, i, 0);
 
   avr->sleep = no_sleep;  // pacing is ours (below), not usleep() inside simavr
   uint32_t flags = 0;  // no stdio echo of the board's output, no poll-sleep
