@@ -293,7 +293,7 @@ int main(int argc, char **argv) {
   avr->log = 0;
   // Motor pin 3 is PD3 = INT1. While it is low (motor off), simavr's strict level triggering
   // polls the pin every cycle for an interrupt the firmware never enables (EIMSK = 0), so the
-  // emulated AVR could not sleep between events: ~60 % of a core per board instead of ~2 %.
+  // emulated AVR could not sleep between events: ~60 % of a core per idle board instead of ~7 %.
   // Without it a held-low pin raises the (disabled) flag once, on the edge.
   for (uint8_t i = 0; i < 2; i++) avr_extint_set_strict_lvl_trig(avr, i, 0);
 
