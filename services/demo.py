@@ -40,7 +40,15 @@ from bunny.messages import (
 )
 from bunny.sched import process_scheduling
 from bunny.testing import free_tcp_port
-from bunny_services.up import NICE, ProcessSpec, RestartPolicy, Supervisor, parse_sets, stack
+from bunny_services.up import (
+    NICE,
+    ProcessSpec,
+    RestartPolicy,
+    Supervisor,
+    Topology,
+    parse_sets,
+    stack,
+)
 
 SERVICES = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
             "recorder", "visionpro-sim")
@@ -135,7 +143,8 @@ def _pct(xs: list[float], q: float) -> float | None:
 
 
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
-        sets: dict[str, list[str]] | None = None, realtime: bool = False) -> dict[str, Any]:
+        sets: dict[str, list[str]] | None = None, realtime: bool = False,
+        topology: Topology = "direct") -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
@@ -151,18 +160,20 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     }
     extra = sets or {}
     services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True,
-                     sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}}, realtime=realtime)
+                     sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}}, realtime=realtime,
+                     topology=topology)
     haptics = next(i for i, s in enumerate(services) if s.name == "haptics-driver")
     specs = [
         *services[:haptics], *boards, *services[haptics:],  # the gloves' serial links exist before the driver opens them
         ProcessSpec("visionpro-sim", (sys.executable, "-m", "bunny_services.cli", "visionpro-sim",
                                       "--port", str(avp_port), "--script", script, "--loop"), stdout_to_stderr=True),
     ]
-    say(f"starting {len(specs)} processes through router {endpoint}"
+    say(f"starting {len(specs)} processes, router {endpoint}, {topology} topology"
         + ("" if boards else " (no emulated glove: needs a checkout's firmware/ and the AVR toolchain)"))
     sup = Supervisor(specs, RestartPolicy(initial_s=0.5, max_s=2.0))
     trace = Trace()
-    summary: dict[str, Any] = {"router": endpoint, "script": script, "emulated_glove": bool(boards)}
+    summary: dict[str, Any] = {"router": endpoint, "topology": topology, "script": script,
+                               "emulated_glove": bool(boards)}
     t_start = time.monotonic()
     sup.start()
     try:
@@ -284,7 +295,7 @@ def _print(s: dict[str, Any]) -> None:
     if "latency_ms" not in s:
         print(f"pipeline          FAILED: {s.get('error', 'no summary')}; exit codes {s.get('exit_codes')}")
         return
-    print(f"operator script   {s['script']} (simulated Vision Pro), router {s['router']}, "
+    print(f"operator script   {s['script']} (simulated Vision Pro), router {s['router']} ({s['topology']}), "
           f"start-up {s.get('startup_s', '-')} s")
     print("streams (Hz)      " + "\n                  ".join(f"{k:<36} {v:7.1f}" for k, v in s["rates_hz"].items()))
     for path in ("hand", "arm"):
@@ -324,9 +335,11 @@ def cli(argv: list[str] | None = None) -> int:
                         help="a setting for one service, e.g. robot-driver:control_hz=500")
     parser.add_argument("--realtime", action="store_true",
                         help="the control path at real-time priority, as `bunny up --realtime` (needs spare cores)")
+    parser.add_argument("--topology", choices=["direct", "routed"], default="direct",
+                        help="direct (default): the services send to one another; routed: through the router")
     args = parser.parse_args(argv)
     summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for),
-                  realtime=args.realtime)
+                  realtime=args.realtime, topology=args.topology)
     if args.json:
         print(json.dumps(summary, default=str))
     else:

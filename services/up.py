@@ -9,6 +9,7 @@ owns the processes.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import os
 import signal
@@ -18,6 +19,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 from bunny.logs import fields, setup_logging
 
@@ -34,6 +36,33 @@ STACK = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge"
 #: (the recorder missed its deadline). The systemd units and docker-compose set the same.
 REALTIME: dict[str, int] = {"robot-driver": 30, "arm-control": 20, "hand-retarget": 20, "pose-bridge": 20,
                             "haptics-driver": 15}
+
+#: How the services' data travels. ``routed``: every message through the router (a client each).
+#: ``direct``: the services are Zenoh peers that meet through the router (its gossip) and then
+#: send to one another over their own loopback links, one hop instead of two. The router still
+#: serves clients (the monitor, ``bunny demo``'s tracing) and liveliness. On a loaded 2-core
+#: machine the router's hop was most of the hand path's latency (``benchmarks/README.md``).
+Topology = Literal["direct", "routed"]
+
+
+def default_topology(endpoint: str) -> Topology:
+    """``direct`` for a plain-TCP router on the loopback (every service on this host), else
+    ``routed``: across hosts, and over TLS, where the router's access control must see every
+    command (the secure variant), the data goes through the router."""
+    scheme, _, address = endpoint.partition("/")
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if scheme != "tcp":
+        return "routed"
+    try:
+        return "direct" if host == "localhost" or ipaddress.ip_address(host).is_loopback else "routed"
+    except ValueError:
+        return "routed"
+
+
+def _peer_listen(endpoint: str) -> str:
+    """Where a ``direct`` peer listens: a free port on the router's loopback address."""
+    host = endpoint.partition("/")[2].rsplit(":", 1)[0]
+    return f"tcp/{host}:0"
 
 
 @dataclass(frozen=True)
@@ -171,13 +200,20 @@ class Supervisor:
 
 
 def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, list[str]],
-          realtime: bool = False) -> list[ProcessSpec]:
+          realtime: bool = False, topology: Topology | None = None) -> list[ProcessSpec]:
     """The processes of ``names`` (in STACK order), all joined to ``endpoint``; ``realtime``:
-    the control path at its ``REALTIME`` priority (a setting in ``sets`` still wins)."""
+    the control path at its ``REALTIME`` priority; ``topology`` (default: ``default_topology``):
+    how the services of ``STACK`` exchange data (helpers such as the monitor stay clients).
+    A setting in ``sets`` still wins."""
+    topology = topology or default_topology(endpoint)
+    if topology == "direct" and default_topology(endpoint) != "direct":
+        raise ValueError(f"the direct topology needs a plain-TCP router on the loopback, not {endpoint}")
+    peer = ["bus.mode=peer", f'bus.listen=["{_peer_listen(endpoint)}"]'] if topology == "direct" else []
     specs = []
     for name in [n for n in STACK if n in names] + [n for n in names if n not in STACK]:
         rt = ["scheduling.policy=rr", f"scheduling.priority={REALTIME[name]}"] if realtime and name in REALTIME else []
-        extra = [a for kv in [*rt, *sets.get(name, [])] for a in ("--set", kv)]
+        own = peer if name in STACK and name != "router" else []
+        extra = [a for kv in [*own, *rt, *sets.get(name, [])] for a in ("--set", kv)]
         if name == "router":
             if router:
                 specs.append(ProcessSpec.bunny("router", "--listen", endpoint, *extra))
@@ -210,13 +246,20 @@ def cli(argv: list[str] | None = None) -> int:
                         help="a setting for one service, e.g. arm-control:solver.codegen=false")
     parser.add_argument("--realtime", action="store_true",
                         help="the control path at real-time priority (SCHED_RR; needs spare cores and the privilege)")
+    parser.add_argument("--topology", choices=["direct", "routed"],
+                        help="direct: the services send to one another (peers); routed: through the router "
+                             "(default: direct with a router on the loopback, else routed)")
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
     args = parser.parse_args(argv)
     setup_logging("info", args.log_format)
     names = args.only.split(",") if args.only else list(STACK)
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
-    sup = Supervisor(stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for),
-                           realtime=args.realtime))
+    try:
+        specs = stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for),
+                      realtime=args.realtime, topology=args.topology)
+    except ValueError as exc:
+        raise SystemExit(f"bunny up: {exc}") from None
+    sup = Supervisor(specs)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

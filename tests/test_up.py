@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
@@ -15,7 +16,7 @@ from bunny import keys
 from bunny.bus import Bus, BusConfig
 from bunny.messages import JointState
 from bunny.testing import free_tcp_port, wait_for
-from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, stack
+from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, default_topology, stack
 
 
 def test_restart_backoff_doubles_to_its_cap_and_a_long_healthy_run_resets_it() -> None:
@@ -27,16 +28,32 @@ def test_restart_backoff_doubles_to_its_cap_and_a_long_healthy_run_resets_it() -
 
 def test_the_stack_starts_the_router_first_and_joins_everyone_to_it() -> None:
     specs = stack("tcp/127.0.0.1:1", ["recorder", "router", "robot-driver"], router=True,
-                  sets={"robot-driver": ["sim.realtime=true"]})
+                  sets={"robot-driver": ["sim.realtime=true"]}, topology="routed")
     assert [s.name for s in specs] == ["router", "robot-driver", "recorder"]
     assert specs[0].command[-2:] == ("--listen", "tcp/127.0.0.1:1")
     assert specs[1].command[-4:] == ("--connect", "tcp/127.0.0.1:1", "--set", "sim.realtime=true")
 
 
-@pytest.fixture
-def supervised():  # type: ignore[no-untyped-def]
+def test_on_one_host_the_services_are_direct_peers_and_helpers_stay_clients_of_the_router() -> None:
+    specs = {s.name: s.command for s in stack("tcp/127.0.0.1:1", ["router", "robot-driver", "monitor"],
+                                               router=True, sets={})}
+    assert specs["robot-driver"][-4:] == ("--set", "bus.mode=peer", "--set", 'bus.listen=["tcp/127.0.0.1:0"]')
+    assert "bus.mode=peer" not in specs["router"] and "bus.mode=peer" not in specs["monitor"]
+
+
+def test_across_hosts_and_over_tls_the_data_goes_through_the_router() -> None:
+    assert default_topology("tcp/127.0.0.1:7447") == default_topology("tcp/[::1]:7447") == "direct"
+    assert default_topology("tcp/10.0.0.1:7447") == "routed"
+    assert default_topology("tls/127.0.0.1:7447") == "routed"  # the secure variant's access control sees all
+    assert "bus.mode=peer" not in stack("tcp/10.0.0.1:7447", ["robot-driver"], router=False, sets={})[0].command
+    with pytest.raises(ValueError, match="loopback"):
+        stack("tcp/10.0.0.1:7447", ["robot-driver"], router=False, sets={}, topology="direct")
+
+
+@pytest.fixture(params=["direct", "routed"])
+def supervised(request):  # type: ignore[no-untyped-def]
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    specs = stack(endpoint, ["router", "robot-driver", "monitor"], router=True, sets={})
+    specs = stack(endpoint, ["router", "robot-driver", "monitor"], router=True, sets={}, topology=request.param)
     sup = Supervisor(specs, RestartPolicy(initial_s=0.2, max_s=1.0))
     sup.start()
     stop_polling = threading.Event()
@@ -46,21 +63,28 @@ def supervised():  # type: ignore[no-untyped-def]
             sup.poll()
 
     poller = threading.Thread(target=poll, daemon=True)
-    bus = None
+    buses: list[Bus] = []
     try:  # whatever fails from here on, the supervised processes are stopped (never left behind)
-        bus = Bus.open(BusConfig(connect=[endpoint], open_timeout_s=30), "test")  # the router's own start-up
-        states: list[float] = []
-        bus.subscribe(keys.joint_state("left"), JointState, lambda r: states.append(time.monotonic()))
+        # a client of the router (as the monitor and the demo are) and, with the direct topology,
+        # a peer of the services (as the services are to one another)
+        configs = {"client": BusConfig(connect=[endpoint], open_timeout_s=30)}  # the router's own start-up
+        if request.param == "direct":
+            configs["peer"] = BusConfig(connect=[endpoint], mode="peer", listen=["tcp/127.0.0.1:0"])
+        states: dict[str, list[float]] = {}
+        for role, config in configs.items():
+            buses.append(bus := Bus.open(config, f"test-{role}"))
+            arrivals = states[role] = []
+            bus.subscribe(keys.joint_state("left"), JointState, lambda r, a=arrivals: a.append(time.monotonic()))
         alive: set[str] = set()
-        bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else alive.discard(k.split("/")[2]))
+        buses[0].watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else alive.discard(k.split("/")[2]))
         poller.start()
-        wait_for(lambda: {"router", "robot-driver", "monitor"} <= alive and len(states) > 10, 60)
+        wait_for(lambda: {"router", "robot-driver", "monitor"} <= alive and all(len(a) > 10 for a in states.values()), 60)
         yield sup, states, alive
     finally:
         stop_polling.set()
         if poller.is_alive():
             poller.join()
-        if bus is not None:
+        for bus in buses:
             bus.close()
         codes = sup.stop()
         assert all(c == 0 for c in codes.values()), codes  # every service stopped cleanly on SIGTERM
@@ -75,18 +99,23 @@ def test_kill_9_of_one_service_restarts_it_and_the_others_keep_running(supervise
     after = sup.pids()
     assert after["router"] == before["router"] and after["robot-driver"] == before["robot-driver"]
     assert sup.restarts()["monitor"] == 1
-    n = len(states)
-    wait_for(lambda: len(states) > n + 50, 5)  # the robot never stopped publishing
+    n = len(states["client"])
+    wait_for(lambda: len(states["client"]) > n + 50, 5)  # the robot never stopped publishing
 
 
 def test_after_a_router_restart_every_service_reconnects_and_the_stream_resumes_within_2_s(supervised) -> None:  # type: ignore[no-untyped-def]
-    sup, states, _ = supervised
+    sup, states, alive = supervised
     before = sup.pids()
+    killed_at = time.monotonic()
     os.kill(before["router"], signal.SIGKILL)
     wait_for(lambda: sup.pids()["router"] not in (None, before["router"]), 10)
-    n = len(states)
-    resumed_after = wait_for(lambda: len(states) > n + 10, 10)
+    n = len(states["client"])
+    resumed_after = wait_for(lambda: len(states["client"]) > n + 10, 10)
     assert resumed_after < 2.0 + 0.5, resumed_after  # + the new router's own start-up
+    wait_for(lambda: "router" in alive, 10)
+    if "peer" in states:  # peers that already met keep their own links: no gap at all
+        during = [t for t in states["peer"] if t >= killed_at - 0.05]
+        assert len(during) > 10 and max(b - a for a, b in itertools.pairwise(during)) < 0.2
     after = sup.pids()
     assert after["robot-driver"] == before["robot-driver"] and after["monitor"] == before["monitor"]
     assert sup.restarts() == {"router": 1, "robot-driver": 0, "monitor": 0}
