@@ -368,6 +368,18 @@ def _env_file(path: Path) -> dict[str, str]:
     return {k: v for k, v in pairs}
 
 
+def _commented(path: Path, section: str) -> dict[str, str]:
+    """The commented settings of the block that starts with the comment naming ``section``."""
+    lines = path.read_text().splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("#") and section in ln)
+    block = []
+    for ln in lines[start:]:
+        if not ln.startswith("#"):
+            break
+        block.append(ln)
+    return dict(ln[1:].split("=", 1) for ln in block if re.match(r"#[A-Z_]+=", ln))
+
+
 def test_environment_files_hold_real_settings() -> None:
     shared = _env_file(DEPLOY / "systemd" / "bunny.env")
     assert shared["ZENOH_CONFIG"] == "/etc/bunny/zenoh/client.json5"
@@ -382,10 +394,21 @@ def test_environment_files_hold_real_settings() -> None:
             assert cfg.bus.connect == ["tcp/robot-host.local:7447"]
     # The commented secure lines are real settings too, once uncommented.
     for name in ("bunny.env", "router.env"):
-        text = (DEPLOY / "systemd" / name).read_text()
-        secure = dict(ln[1:].split("=", 1) for ln in text.splitlines() if re.match(r"#[A-Z_]+=", ln))
+        secure = _commented(DEPLOY / "systemd" / name, "Secure variant")
         assert "secure" in secure["ZENOH_CONFIG"] and "tls/" in secure.get("BUNNY_BUS__CONNECT", "") + \
             secure.get("BUNNY_BUS__LISTEN", "")
+
+
+def test_one_host_lines_make_the_services_direct_peers_and_leave_the_router_a_router() -> None:
+    shared = {**_env_file(DEPLOY / "systemd" / "bunny.env"), **_commented(DEPLOY / "systemd" / "bunny.env", "one host")}
+    for path in UNITS:
+        name = path.name.removeprefix("bunny-").removesuffix(".service")
+        own = DEPLOY / "systemd" / f"{name}.env"
+        cfg = assert_valid_settings(name, {**shared, **(_env_file(own) if own.exists() else {})}, own.name)
+        if name == "router":
+            assert cfg.bus.mode == "router" and cfg.bus.listen == ["tcp/0.0.0.0:7447"]
+        else:  # as `bunny up` makes them (bunny_services.up.stack)
+            assert (cfg.bus.mode, cfg.bus.connect, cfg.bus.listen) == ("peer", ["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:0"])
 
 
 def test_the_secure_drop_in_binds_each_units_own_identity(systemd_root: Path) -> None:
