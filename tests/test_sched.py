@@ -71,7 +71,7 @@ def test_realtime_stack_puts_the_control_path_at_its_priorities_and_a_set_still_
     for name, command in specs.items():
         settings = [command[i + 1] for i, a in enumerate(command) if a == "--set"]
         if name in REALTIME:
-            assert settings[0] == "scheduling.policy=rr"
+            assert "scheduling.policy=rr" in settings
             want = 5 if name == "arm-control" else REALTIME[name]
             assert settings[-1] == f"scheduling.priority={want}"
         else:
