@@ -293,6 +293,12 @@ def test_ipopt_with_the_papers_forms_also_tracks() -> None:
     assert np.linalg.norm(ctl.models.fine.T_world_ee(q)[:3, 3] - T[:3, 3]) < 0.005
 
 
+def _built_name(build_args: tuple) -> str:  # type: ignore[type-arg]
+    """What a ``solver._build`` call built: a CasADi function's name, or our C file's (its folder)."""
+    fn, folder = build_args[0], build_args[1]
+    return fn.name() if fn is not None else folder.name.split("-")[0]
+
+
 def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     import bunny_services.arm_control.solver as solver_mod
 
@@ -307,9 +313,9 @@ def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, mo
     ctl_mod._SOLVERS.clear()  # a new process would look up the disk cache again: no rebuild
     ctl_mod.get_measure.cache_clear()
     ArmController("left", cfg)
-    built = sorted(b[0].name() for b in builds)  # the solver, and both arms' safety-filter kinematics
-    assert built == ["arm_gn", "geometry_left", "geometry_right"]
-    assert len(list(tmp_path.glob("*/solver.so"))) == 3
+    built = sorted(_built_name(b) for b in builds)  # the solver, both arms' safety-filter kinematics, the distances
+    assert built == ["arm_gn", "distances", "geometry_left", "geometry_right"]
+    assert len(list(tmp_path.glob("*/solver.so"))) == 4
     T = fast.models.fine.T_world_ee(Q_HOME)
     T[:3, 3] += [0.05, -0.03, 0.02]
     a, b = fast.step(Q_HOME, T, dt_s=DT).q_rad, compiled.step(Q_HOME, T, dt_s=DT).q_rad
@@ -333,8 +339,8 @@ def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_
     ctl_mod._SOLVERS.clear()  # a new process looks the library up on disk: no rebuild
     again = ArmController("left", cfg)
     assert again.solver.compiled and again.solver is not compiled.solver
-    assert sorted(b[0].name() for b in builds) == ["arm_ipopt", "geometry_left", "geometry_right"]
-    assert len(list(tmp_path.glob("*/solver.so"))) == 3
+    assert sorted(_built_name(b) for b in builds) == ["arm_ipopt", "distances", "geometry_left", "geometry_right"]
+    assert len(list(tmp_path.glob("*/solver.so"))) == 4
     T0 = plain.models.fine.T_world_ee(Q_HOME)
     q_a, q_b = Q_HOME.copy(), Q_HOME.copy()
     for dp in ([0.05, -0.03, 0.02], [0.0, 0.04, -0.03], [-0.04, 0.0, 0.05], [0.02, 0.02, 0.02]):
@@ -481,6 +487,28 @@ def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen
             assert np.abs(J - want.J).max() < 1e-12 and np.abs(T - want.T_world_ee).max() < 1e-12
             actives.append(want.active)
     assert min(actives) < max(actives)  # the samples include configurations near contact and far from it
+
+
+@pytest.mark.parametrize("codegen", [True, False])
+def test_a_non_finite_sphere_measures_nan_and_a_nan_measurement_never_passes_the_filter(codegen: bool, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from bunny_services.arm_control.checks import Measure
+    from bunny_services.arm_control.controller import Checks
+
+    measure = Measure.build(arm_models("left"), codegen=codegen, cache_dir=tmp_path)
+    other, _ = Measure.build(arm_models("right"), codegen=codegen, cache_dir=tmp_path).spheres(Q_HOME)
+    other[3, 0] = np.nan
+    m = measure(Q_HOME, other, 0.06, 0.015)
+    assert np.isnan(m.other_m)  # never "far from the other arm"
+    if codegen:  # the C code trusts the shapes: a wrong one is refused before the call
+        with pytest.raises(ValueError, match="other arm"):
+            measure(Q_HOME, other[:10], 0.06, 0.015)
+    ctl = ArmController("left", fast_config())
+    ok = Checks(0.1, 0.1, 0.1, 0.1, 0.1)
+    for i in range(5):  # any one NaN distance (or sigma) is refused
+        values = [0.1] * 5
+        values[i] = float("nan")
+        assert not ctl._acceptable(Checks(*values), ok)
+    assert ctl._acceptable(ok, ok)
 
 
 # The handover's moment (from a recorded trial): the right hand holds the toy over the middle, the

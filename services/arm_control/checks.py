@@ -1,10 +1,11 @@
-"""The safety filter's measurements at one q: one compiled kinematics call, a few array operations.
+"""The safety filter's measurements at one q: one compiled kinematics call and one distances call.
 
 The filter measures every candidate q on the fine sphere model (~1,300 self pairs, ~5,000 pairs
 with the other arm, the table, pedestal and floor) plus the Jacobian; it runs two to eight times
 per arm per frame. Done pair group by pair group, with three uncompiled CasADi calls, that took
-~0.5 ms a call, more than the solver. :func:`reference_measure` keeps that plain form as the
-specification :class:`Measure` is tested against.
+~0.5 ms a call, more than the solver; as whole-array numpy, ~110 us; in one C pass
+(``distances.c``), ~20 us. :func:`reference_measure` keeps the plain form as the specification
+:class:`Measure` is tested against; without a C compiler it measures with numpy.
 
     measure = Measure.build(models, codegen=True, cache_dir=None)
     m = measure(q, other_fine, act_m=0.06, act_env_m=0.015)   # Measurement
@@ -12,7 +13,9 @@ specification :class:`Measure` is tested against.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -21,13 +24,16 @@ import casadi as ca
 import numpy as np
 
 from .objective import FLOOR_Z, HAND_BODY, OBSTACLE_BOXES, hash_model
-from .solver import CFunction, compile_cached, default_cache_dir
+from .solver import CFunction, compile_c_file, compile_cached, default_cache_dir
 
 if TYPE_CHECKING:
     from .controller import ArmModels
 
+log = logging.getLogger("bunny.arm-control")
+
 #: Bumped when the generated functions change (part of the cache key).
 CHECKS_VERSION = 2
+DISTANCES_C = Path(__file__).with_name("distances.c")
 
 
 @dataclass(frozen=True)
@@ -98,7 +104,8 @@ class Measure:
     spheres against its own and the other arm's, then the checked pairs are picked out of it.
     """
 
-    def __init__(self, models: ArmModels, geometry: ca.Function | CFunction, compiled: bool) -> None:
+    def __init__(self, models: ArmModels, geometry: ca.Function | CFunction, compiled: bool,
+                 distances: Path | None = None) -> None:
         self._geometry = geometry
         self.compiled = compiled
         kin = models.fine
@@ -113,6 +120,12 @@ class Measure:
         self._box_h = np.array([h for _, h in OBSTACLE_BOXES])[:, None, :]
         self._hand = _hand_pairs(models)
         self._arm = ~self._hand
+        self._kernel: _DistancesKernel | None = None
+        if distances is not None:
+            try:
+                self._kernel = _DistancesKernel(distances, pairs, self._mv, self._hand)
+            except (OSError, AttributeError) as exc:  # a library that does not load: numpy measures
+                log.error("not using %s (%s): the distances stay in numpy", distances, exc)
 
     @classmethod
     def build(cls, models: ArmModels, *, codegen: bool, cache_dir: Path | None = None) -> Measure:
@@ -123,11 +136,15 @@ class Measure:
                 hash_model(h, m)
             lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir())
             if lib is not None:
-                return cls(models, CFunction.load(geometry, lib), True)
+                return cls(models, CFunction.load(geometry, lib), True,
+                           compile_c_file(DISTANCES_C, cache_dir or default_cache_dir()))
         return cls(models, geometry, False)
 
     def __call__(self, q: np.ndarray, other_fine: np.ndarray | None, act_m: float, act_env_m: float) -> Measurement:
         fine, _, J, p, R = self._geometry(q)
+        if self._kernel is not None:
+            self_m, other_m, env_m, hand_m, active = self._kernel(fine, other_fine, act_m, act_env_m)
+            return Measurement(self_m, other_m, env_m, hand_m, active, J, _pose(p, R))
         C = np.asarray(fine)[:3].T  # (n, 3); np.asarray: the uncompiled fallback returns DMs
         sq = np.einsum("ij,ij->i", C, C)
         d_self = np.sqrt(np.maximum((sq[:, None] + sq[None, :] - 2.0 * (C @ C.T)).take(self._self_flat), 0.0))
@@ -161,6 +178,43 @@ class Measure:
         """(fine (n, 4), coarse (k, 4)) world spheres x, y, z, r at ``q``."""
         fine, coarse, *_ = self._geometry(q)
         return np.asarray(fine).T, np.asarray(coarse).T
+
+
+class _DistancesKernel:
+    """``distances.c`` for one arm's sphere model: the pair tables are bound once."""
+
+    def __init__(self, lib: Path, pairs: np.ndarray, moving: np.ndarray, hand_pairs: np.ndarray) -> None:
+        self._fn = ctypes.CDLL(str(lib)).bunny_arm_distances
+        self._fn.restype = None
+        i64, f64, ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+        self._fn.argtypes = [ptr, i64, ptr, i64, ptr, i64, ptr, i64, f64, ptr, i64, ptr, f64, f64, ptr]
+        self._pairs = np.ascontiguousarray(pairs, dtype=np.int64)
+        self._moving = np.ascontiguousarray(moving, dtype=np.int64)
+        if hand_pairs.shape[0] != len(self._moving):
+            raise ValueError(f"hand pairs {hand_pairs.shape} do not match {len(self._moving)} moving spheres")
+        self._n_min = int(max(self._pairs.max(initial=-1), self._moving.max(initial=-1))) + 1  # spheres indexed
+        self._boxes = np.ascontiguousarray([[*c, *h] for c, h in OBSTACLE_BOXES], dtype=np.float64)
+        self._hand = np.ascontiguousarray(hand_pairs, dtype=np.uint8)
+        self._n_other = hand_pairs.shape[1]
+
+    def __call__(self, fine: np.ndarray, other_fine: np.ndarray | None, act_m: float,
+                 act_env_m: float) -> tuple[float, float, float, float, int]:
+        spheres = np.asarray(fine, dtype=np.float64).T  # (4, n) column-major -> rows x, y, z, r
+        if not spheres.flags.c_contiguous:
+            spheres = np.ascontiguousarray(spheres)
+        other = None if other_fine is None else np.ascontiguousarray(other_fine, dtype=np.float64)
+        # the C code trusts these shapes (it indexes by the bound tables)
+        if spheres.shape[1] != 4 or spheres.shape[0] < self._n_min:
+            raise ValueError(f"this arm's spheres do not fit its pair tables: {spheres.shape}")
+        if other is not None and other.shape != (self._n_other, 4):
+            raise ValueError(f"other arm's spheres must be ({self._n_other}, 4), got {other.shape}")
+        out = np.empty(5)  # per call: the measure may be called from more than one thread
+        self._fn(spheres.ctypes.data, len(spheres), self._pairs.ctypes.data, len(self._pairs), self._moving.ctypes.data,
+                 len(self._moving), self._boxes.ctypes.data, len(self._boxes), FLOOR_Z,
+                 None if other is None else other.ctypes.data, self._n_other, self._hand.ctypes.data,
+                 act_m, act_env_m, out.ctypes.data)
+        active = int(out[4]) if np.isfinite(out[4]) else 0  # NaN: every distance is NaN as well
+        return float(out[0]), float(out[1]), float(out[2]), float(out[3]), active
 
 
 def _pose(p: object, R: object) -> np.ndarray:

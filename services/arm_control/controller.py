@@ -185,9 +185,9 @@ class ArmController:
         eps = 1e-9
         for now, before, floor in ((c.self_m, c_prev.self_m, s.margin_m), (c.other_m, c_prev.other_m, s.margin_m),
                                    (c.env_m, c_prev.env_m, s.env_margin_m), (c.hand_m, c_prev.hand_m, s.hand_margin_m)):
-            if now < floor and now < before - eps:  # below the floor and not improving
+            if not (now >= floor or now >= before - eps):  # below the floor and not improving (or NaN)
                 return False
-        if self.config.terms.singularity and c.sigma_min < s.sigma_floor and c.sigma_min < c_prev.sigma_min - eps:
+        if self.config.terms.singularity and not (c.sigma_min >= s.sigma_floor or c.sigma_min >= c_prev.sigma_min - eps):
             return False
         return True
 

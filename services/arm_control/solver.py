@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import hashlib
 import logging
 import os
 import shutil
@@ -18,6 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -198,17 +200,29 @@ def compile_cached(fn: ca.Function, key: str, cache_dir: Path,
     """Generate C for ``fn`` (``source`` writes it), compile it with gcc once per key and return
     the library; None (logged) when there is no C compiler. A file lock keeps parallel builders
     (tests, both arms' processes) from racing; the library appears atomically."""
+    return _compile_once(fn.name(), key, cache_dir, lambda folder, lib: _build(fn, folder, lib, source))
+
+
+def compile_c_file(c_file: Path, cache_dir: Path) -> Path | None:
+    """A C file of ours, compiled as the generated ones are, once per content."""
+    text = c_file.read_text()
+    key = f"{c_file.stem}-{hashlib.sha256(text.encode()).hexdigest()[:16]}"
+    return _compile_once(c_file.stem, key, cache_dir,
+                         lambda folder, lib: _build(None, folder, lib, lambda _fn, src: src.write_text(text)))
+
+
+def _compile_once(label: str, key: str, cache_dir: Path, build: Callable[[Path, Path], None]) -> Path | None:
     folder = cache_dir / key
     lib = folder / "solver.so"
     if not lib.exists():
         if _compiler() is None:
-            log.warning("no C compiler (gcc/cc) on PATH: %s runs uncompiled (slower)", fn.name())
+            log.warning("no C compiler (gcc/cc) on PATH: %s runs uncompiled (slower)", label)
             return None
         folder.mkdir(parents=True, exist_ok=True)
         with open(folder / ".lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if not lib.exists():
-                _build(fn, folder, lib, source)
+                build(folder, lib)
     return lib
 
 
@@ -312,8 +326,8 @@ def _compiler() -> str | None:
     return shutil.which("gcc") or shutil.which("cc")
 
 
-def _build(fn: ca.Function, folder: Path, lib: Path,
-           source: Callable[[ca.Function, Path], None] = _solver_source) -> None:
+def _build(fn: ca.Function | None, folder: Path, lib: Path,
+           source: Callable[[Any, Path], None] = _solver_source) -> None:
     cc = _compiler()
     if cc is None:
         raise SolverBuildError("no C compiler (gcc/cc) on PATH: set solver.codegen=false")
