@@ -96,6 +96,13 @@ class Trace:
             return {k: (n - 1) / (self.last_s[k] - self.first_s[k])
                     for k, n in sorted(self.counts.items()) if n > 1 and self.last_s[k] > self.first_s[k]}
 
+    def reach(self, path: str, from_ns: int, to_ns: int) -> tuple[int, int]:
+        """(frames seen received within [from_ns, to_ns], of them applied on every side of ``path``)."""
+        with self.lock:
+            seen = [seq for seq, t in self.frame_rx_ns.items() if from_ns <= t <= to_ns]
+            applied = sum(all(seq in self.applied_ns[f"{path}/{s}"] for s in SIDES) for seq in seen)
+            return len(seen), applied
+
     def latencies_ms(self, path: str, until: str = "applied", since: str = "frame") -> list[float]:
         """Per new pose that got that far: ``since`` (frame received, or the command computed from
         it published) -> ``until`` (command published, or first applied by robot-driver), ms."""
@@ -197,14 +204,14 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
                                  EpisodeStatus, timeout_s=5)
             say(f"recording {status.path}; operator script '{script}' for {duration_s:g} s ...")
             cpu0 = {name: _cpu_s(pid) for name, pid in sup.pids().items()}
-            t0 = time.monotonic()
+            t0, window_start_ns = time.monotonic(), time.time_ns()
             while time.monotonic() - t0 < duration_s:
                 sup.poll()
                 time.sleep(0.2)
                 if not quiet and int(time.monotonic() - t0) % 5 == 0:
                     n = sum(trace.counts.values())
                     print(f"\r  {time.monotonic() - t0:5.1f} s  {n} messages", end="", flush=True)
-            elapsed = time.monotonic() - t0
+            elapsed, window_end_ns = time.monotonic() - t0, time.time_ns()
             say("")
             cpu = {name: round(100 * (_cpu_s(pid) - cpu0.get(name, 0.0)) / elapsed, 1)
                    for name, pid in sup.pids().items()}
@@ -215,7 +222,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
                                     EpisodeStatus, timeout_s=10)
             except RequestError as exc:  # the run's measurements still stand; the recording is unknown
                 summary["error"] = f"the recorder did not confirm the episode: {exc}"
-            summary.update(_summarise(trace, cpu, final, sup.restarts()))
+            summary.update(_summarise(trace, cpu, final, sup.restarts(), (window_start_ns, window_end_ns)))
     except RequestError as exc:  # a service that does not answer (starved, crashed): reported, not raised
         summary["error"] = str(exc)
         say(f"error: {exc}")
@@ -227,8 +234,10 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
 
 
 def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
-               restarts: dict[str, int]) -> dict[str, Any]:
+               restarts: dict[str, int], window_ns: tuple[int, int]) -> dict[str, Any]:
     arm, hand = trace.latencies_ms("arm"), trace.latencies_ms("hand")
+    # the last half second's frames may still be on their way when this runs: left out
+    reach = {path: trace.reach(path, window_ns[0], window_ns[1] - 500_000_000) for path in ("arm", "hand")}
     with trace.lock:  # the bus's threads still write: messages flow until the services stop
         stats = dict(trace.stats)
         frames = len(trace.frame_rx_ns)
@@ -248,6 +257,10 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
         # normal priority, can miss frames that the real-time pipeline still carried
         "frames_published": int(c.get("pose-bridge", {}).get(f"sent/{keys.HAND_FRAMES}", 0)),
         "frames_reaching_robot": reached,
+        # every new pose reaching the robot: of the frames the demo saw in the timed window, the
+        # share whose commands both arms (hands) applied
+        "poses_applied": {path: {"seen": n, "applied_pct": round(100 * k / n, 2) if n else None}
+                          for path, (n, k) in reach.items()},
         "solver_ms": {
             "arm-control": {s: (g.get("arm-control", {}).get(f"{s}/solve_ms_p50"),
                                 g.get("arm-control", {}).get(f"{s}/solve_ms_p99")) for s in SIDES},
@@ -301,7 +314,8 @@ def _print(s: dict[str, Any]) -> None:
     for path in ("hand", "arm"):
         lat = s["latency_ms"][path]
         print(f"latency {path:<5}     Vision Pro frame received -> applied by robot-driver: p50 {_fmt(lat['p50'], ' ms')}, "
-              f"p99 {_fmt(lat['p99'], ' ms')} ({lat['n']} poses; {s['frames_reaching_robot'][path]}/{s['frames']} frames)")
+              f"p99 {_fmt(lat['p99'], ' ms')} ({lat['n']} poses); applied on both sides: "
+              f"{_fmt(s['poses_applied'][path]['applied_pct'], ' %')} of {s['poses_applied'][path]['seen']} new poses")
     print("stages (p50)      " + ", ".join(f"{k} {_fmt(v, ' ms')}" for k, v in s["stages_ms"].items()))
     for svc, sides in s["solver_ms"].items():
         print(f"solver {svc:<14} " + ", ".join(f"{side} p50 {_fmt(v[0], ' ms')} p99 {_fmt(v[1], ' ms')}"

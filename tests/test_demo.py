@@ -22,8 +22,11 @@ def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_p
     assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
             "recorder"} <= set(s["alive"])
     assert s["rates_hz"]["bunny/vision/hands"] > 60  # ~90 new poses a second from the simulated headset
+    assert s["topology"] == "direct"  # one host: the services send to one another
     for path in ("hand", "arm"):
         assert s["latency_ms"][path]["n"] > 0 and s["latency_ms"][path]["p50"] > 0
+        applied = s["poses_applied"][path]
+        assert applied["seen"] > 100 and 0 < applied["applied_pct"] <= 100
     assert min(s["haptic_frames"].values()) > 0
     assert all(code in (0, -15) for code in s["exit_codes"].values())
     # the default is normal scheduling (--realtime is a choice for machines with spare cores)
