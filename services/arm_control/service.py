@@ -78,7 +78,6 @@ class ArmControl(Service[ArmControlConfig]):
         loop = RateLoop(self.config.loop_hz)
         self.loops["control"] = loop
         while loop.wait(stop, wake=self._frame_arrived):
-            self._sync_states()
             got = self.frames.get()
             now = time.monotonic()
             if got is not None and got.msg.seq != self._last_seq:
@@ -89,7 +88,11 @@ class ArmControl(Service[ArmControlConfig]):
                 else:
                     self._last_frame_s = now
                     self._on_frame(got.msg, now)
+                    # the measured states after the commands are out (decoding them took ~0.1 ms
+                    # of every frame's latency before): a resync applies from the next frame
+                    self._sync_states()
                     continue
+            self._sync_states()
             if now - self._last_frame_s > self.config.teleop.stale_after_s and \
                     now - self._last_hold_s >= 1.0 / self.config.hold_publish_hz:
                 self._last_hold_s = now
