@@ -30,10 +30,11 @@ STACK = ("router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge"
 
 #: ``--realtime``: SCHED_RR priorities of the control path (``bunny.sched``). The robot-driver,
 #: the safety layer, preempts everything; then the motion path; then the touch feedback. The
-#: recorder stays normal: it buffers. So does the router: real-time, it cut the hops' latency
-#: most, but relayed each message the moment it came instead of batching what arrived together,
-#: took twice the CPU (19 % against 8-9 % of a core) and starved the rest of a 2-core machine
-#: (the recorder missed its deadline). The systemd units and docker-compose set the same.
+#: recorder stays normal: it buffers. So does the router: routed, real-time, it cut the hops'
+#: latency most, but relayed each message the moment it came instead of batching what arrived
+#: together, took twice the CPU (19 % against 8-9 % of a core) and starved the rest of a 2-core
+#: machine (the recorder missed its deadline); direct, the control path does not pass it. The
+#: systemd units and docker-compose set the same.
 REALTIME: dict[str, int] = {"robot-driver": 30, "arm-control": 20, "hand-retarget": 20, "pose-bridge": 20,
                             "haptics-driver": 15}
 
