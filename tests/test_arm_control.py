@@ -511,6 +511,21 @@ def test_a_non_finite_sphere_measures_nan_and_a_nan_measurement_never_passes_the
     assert ctl._acceptable(ok, ok)
 
 
+def test_a_distances_library_that_does_not_build_leaves_the_measurements_to_numpy(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from bunny_services.arm_control import checks
+    from bunny_services.arm_control.solver import SolverBuildError
+
+    def broken(*_: object) -> None:
+        raise SolverBuildError("gcc failed on distances.c")
+
+    monkeypatch.setattr(checks, "compile_c_file", broken)
+    models = arm_models("left")
+    measure = checks.Measure.build(models, codegen=True, cache_dir=tmp_path)
+    assert measure.compiled and measure._kernel is None  # the kinematics compiled, the distances in numpy
+    m, want = measure(Q_HOME, None, 0.06, 0.015), checks.reference_measure(models, Q_HOME, None, 0.06, 0.015)
+    assert abs(m.self_m - want.self_m) < 1e-9 and m.active == want.active
+
+
 # The handover's moment (from a recorded trial): the right hand holds the toy over the middle, the
 # left comes from below, palm up, fingers pointing right.
 Q_HANDOVER = {"left": np.array([-0.4116, 0.6971, -0.0347, 1.275, -1.8831, 1.2057, 1.0452]),

@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from .objective import FLOOR_Z, HAND_BODY, OBSTACLE_BOXES, hash_model
-from .solver import CFunction, compile_c_file, compile_cached, default_cache_dir
+from .solver import CFunction, SolverBuildError, compile_c_file, compile_cached, default_cache_dir
 
 if TYPE_CHECKING:
     from .controller import ArmModels
@@ -136,8 +136,12 @@ class Measure:
                 hash_model(h, m)
             lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir())
             if lib is not None:
-                return cls(models, CFunction.load(geometry, lib), True,
-                           compile_c_file(DISTANCES_C, cache_dir or default_cache_dir()))
+                try:
+                    distances = compile_c_file(DISTANCES_C, cache_dir or default_cache_dir())
+                except SolverBuildError as exc:  # numpy measures the same, slower
+                    log.error("the distances stay in numpy: %s", exc)
+                    distances = None
+                return cls(models, CFunction.load(geometry, lib), True, distances)
         return cls(models, geometry, False)
 
     def __call__(self, q: np.ndarray, other_fine: np.ndarray | None, act_m: float, act_env_m: float) -> Measurement:
