@@ -50,20 +50,24 @@ def default_topology(endpoint: str) -> Topology:
     """``direct`` for a plain-TCP router on the loopback (every service on this host), else
     ``routed``: across hosts, and over TLS, where the router's access control must see every
     command (the secure variant), the data goes through the router."""
-    scheme, _, address = endpoint.partition("/")
-    host = address.rsplit(":", 1)[0].strip("[]")
+    scheme, host = _scheme_host(endpoint)
     if scheme != "tcp":
         return "routed"
     try:
-        return "direct" if host == "localhost" or ipaddress.ip_address(host).is_loopback else "routed"
+        return "direct" if host == "localhost" or ipaddress.ip_address(host.strip("[]")).is_loopback else "routed"
     except ValueError:
         return "routed"
 
 
+def _scheme_host(endpoint: str) -> tuple[str, str]:
+    """``tcp/127.0.0.1:7447`` -> ``("tcp", "127.0.0.1")`` (an IPv6 host keeps its brackets)."""
+    scheme, _, address = endpoint.partition("/")
+    return scheme, address.rsplit(":", 1)[0]
+
+
 def _peer_listen(endpoint: str) -> str:
     """Where a ``direct`` peer listens: a free port on the router's loopback address."""
-    host = endpoint.partition("/")[2].rsplit(":", 1)[0]
-    return f"tcp/{host}:0"
+    return f"tcp/{_scheme_host(endpoint)[1]}:0"
 
 
 @dataclass(frozen=True)
