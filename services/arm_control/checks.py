@@ -100,8 +100,10 @@ def _geometry_function(models: ArmModels) -> ca.Function:
 class Measure:
     """The measurements of one arm at a q (and its world spheres, for the other arm).
 
-    Distances come from one product per call: ``|a − b|² = |a|² + |b|² − 2 a·b`` for this arm's
-    spheres against its own and the other arm's, then the checked pairs are picked out of it.
+    Compiled, the distances come from ``distances.c``. Without it (no C compiler, or a library
+    that does not build or load), from one numpy product per call: ``|a − b|² = |a|² + |b|² −
+    2 a·b`` for this arm's spheres against its own and the other arm's, then the checked pairs are
+    picked out of it.
     """
 
     def __init__(self, models: ArmModels, geometry: ca.Function | CFunction, compiled: bool,
@@ -203,9 +205,7 @@ class _DistancesKernel:
 
     def __call__(self, fine: np.ndarray, other_fine: np.ndarray | None, act_m: float,
                  act_env_m: float) -> tuple[float, float, float, float, int]:
-        spheres = np.asarray(fine, dtype=np.float64).T  # (4, n) column-major -> rows x, y, z, r
-        if not spheres.flags.c_contiguous:
-            spheres = np.ascontiguousarray(spheres)
+        spheres = np.ascontiguousarray(np.asarray(fine, dtype=np.float64).T)  # (4, n) -> rows x, y, z, r
         other = None if other_fine is None else np.ascontiguousarray(other_fine, dtype=np.float64)
         # the C code trusts these shapes (it indexes by the bound tables)
         if spheres.shape[1] != 4 or spheres.shape[0] < self._n_min:
