@@ -256,7 +256,6 @@ def cli(argv: list[str] | None = None) -> int:
                              "(default: direct with a router on the loopback, else routed)")
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
     args = parser.parse_args(argv)
-    setup_logging("info", args.log_format)
     names = args.only.split(",") if args.only else list(STACK)
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
     try:
@@ -264,6 +263,7 @@ def cli(argv: list[str] | None = None) -> int:
                       realtime=args.realtime, topology=args.topology)
     except ValueError as exc:
         raise SystemExit(f"bunny up: {exc}") from None
+    setup_logging("info", args.log_format)
     sup = Supervisor(specs)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -17,6 +17,7 @@ from bunny.bus import Bus, BusConfig
 from bunny.messages import JointState
 from bunny.testing import free_tcp_port, wait_for
 from bunny_services.up import ProcessSpec, RestartPolicy, Supervisor, default_topology, stack
+from bunny_services.up import cli as up_cli
 
 
 def test_restart_backoff_doubles_to_its_cap_and_a_long_healthy_run_resets_it() -> None:
@@ -48,6 +49,8 @@ def test_across_hosts_and_over_tls_the_data_goes_through_the_router() -> None:
     assert "bus.mode=peer" not in stack("tcp/10.0.0.1:7447", ["robot-driver"], router=False, sets={})[0].command
     with pytest.raises(ValueError, match="loopback"):
         stack("tcp/10.0.0.1:7447", ["robot-driver"], router=False, sets={}, topology="direct")
+    with pytest.raises(SystemExit, match="loopback"):  # `bunny up` says so before starting anything
+        up_cli(["--endpoint", "tcp/10.0.0.1:7447", "--no-router", "--topology", "direct"])
 
 
 @pytest.fixture(params=["direct", "routed"])
