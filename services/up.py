@@ -210,8 +210,9 @@ def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, 
     the control path at its ``REALTIME`` priority; ``topology`` (default: ``default_topology``):
     how the services of ``STACK`` exchange data (helpers such as the monitor stay clients).
     A setting in ``sets`` still wins."""
-    topology = topology or default_topology(endpoint)
-    if topology == "direct" and default_topology(endpoint) != "direct":
+    default = default_topology(endpoint)
+    topology = topology or default
+    if topology == "direct" and default != "direct":
         raise ValueError(f"the direct topology needs a plain-TCP router on the loopback, not {endpoint}")
     peer = ["bus.mode=peer", f'bus.listen=["{_peer_listen(endpoint)}"]'] if topology == "direct" else []
     specs = []
