@@ -12,13 +12,19 @@
 
 static double box_sdf(const double *c, const double *box)  /* box: centre (3), half size (3) */
 {
-    double d[3], outside = 0.0, inside = -INFINITY;
+    double outside = 0.0, inside = -INFINITY;
     for (int a = 0; a < 3; ++a) {
-        d[a] = fabs(c[a] - box[a]) - box[3 + a];
-        if (d[a] > 0.0) outside += d[a] * d[a];
-        if (d[a] > inside) inside = d[a];
+        double d = fabs(c[a] - box[a]) - box[3 + a];
+        if (d > 0.0) outside += d * d;
+        if (d > inside) inside = d;
     }
     return sqrt(outside) + (inside < 0.0 ? inside : 0.0);
+}
+
+static double surface_distance(const double *a, const double *b)
+{
+    double dx = a[0] - b[0], dy = a[1] - b[1], dz = a[2] - b[2];
+    return sqrt(dx * dx + dy * dy + dz * dz) - a[3] - b[3];
 }
 
 static int all_finite(const double *x, int64_t n)
@@ -45,9 +51,7 @@ void bunny_arm_distances(const double *spheres, int64_t n_spheres, const int64_t
     double self_m = INFINITY, other_m = INFINITY, env_m = INFINITY, hand_m = INFINITY;
     int64_t active = 0;
     for (int64_t p = 0; p < n_pairs; ++p) {
-        const double *a = spheres + 4 * pairs[2 * p], *b = spheres + 4 * pairs[2 * p + 1];
-        double dx = a[0] - b[0], dy = a[1] - b[1], dz = a[2] - b[2];
-        double d = sqrt(dx * dx + dy * dy + dz * dz) - a[3] - b[3];
+        double d = surface_distance(spheres + 4 * pairs[2 * p], spheres + 4 * pairs[2 * p + 1]);
         if (d < self_m) self_m = d;
         active += d < act_m;
     }
@@ -64,9 +68,7 @@ void bunny_arm_distances(const double *spheres, int64_t n_spheres, const int64_t
         if (other == 0) continue;
         const uint8_t *hand_row = hand_pair + i * n_other;
         for (int64_t j = 0; j < n_other; ++j) {
-            const double *b = other + 4 * j;
-            double dx = a[0] - b[0], dy = a[1] - b[1], dz = a[2] - b[2];
-            double d = sqrt(dx * dx + dy * dy + dz * dz) - a[3] - b[3];
+            double d = surface_distance(a, other + 4 * j);
             if (hand_row[j]) {
                 if (d < hand_m) hand_m = d;
             } else {
