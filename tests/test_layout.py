@@ -12,12 +12,6 @@ from bunny_services.registry import SERVICES
 ROOT = Path(__file__).resolve().parents[1]
 SERVICE_PACKAGES = {s.module.split(".")[1] for s in SERVICES}
 
-#: The one tool that still reaches into a service: the task suite measures the recorded
-#: trajectories with arm-control's own sphere model and checks (the same for both systems it
-#: compares). To go: that measurement belongs in the common library.
-ALLOWED = {("tools.eval.evaluate", "bunny_services.arm_control.controller")}
-
-
 def _imports(path: Path) -> set[str]:
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
@@ -27,9 +21,6 @@ def _imports(path: Path) -> set[str]:
             out.update(alias.name for alias in node.names)
     return out
 
-
-def _module(path: Path, base: Path) -> str:
-    return ".".join(path.relative_to(base).with_suffix("").parts)
 
 
 def test_a_service_imports_no_other_service_and_no_tool() -> None:
@@ -46,8 +37,6 @@ def test_a_tool_reaches_a_service_only_through_its_config_model() -> None:
         for name in _imports(path):
             parts = name.split(".")
             if parts[0] == "bunny_services" and len(parts) > 1 and parts[1] in SERVICE_PACKAGES:
-                if (_module(path, ROOT / "services"), name) in ALLOWED:
-                    continue
                 assert parts[2:] == ["config"], f"{path.relative_to(ROOT)} imports {name}"
 
 

@@ -22,11 +22,12 @@ import numpy as np
 
 from bunny.frames import rotation_angle, slerp
 from bunny.messages import Side
+from bunny.robots.description import FIXED_HEIGHT_LINKS
+from bunny.robots.spheres import STRUCTURAL_PAIR_M
 
 from .checks import Measure
 from .config import ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
-    FIXED_HEIGHT_LINKS,
     ArmKinematics,
     ArmModel,
     coarse_model,
@@ -37,9 +38,6 @@ from .kinematics import (
 from .objective import ProblemSpec, build_problem, pack_params
 from .solver import CODEGEN_VERSION, NlpSolver, SolveOutput
 
-#: A self pair that never separates further than this over the joint range is structure, not a
-#: collision: skipped (the paper's same-link/parent-child rule, extended by measurement).
-STRUCTURAL_PAIR_M = 0.08
 #: Coarse pairs that never come closer than this are left out of the optimisation (speed).
 COARSE_NEVER_CLOSE_M = 0.2
 

@@ -32,10 +32,6 @@ from bunny.robots.spheres import moving_body_parents, pairs_by_link
 #: Hand base frame -> operator-wrist-aligned ee frame (the common library's convention).
 R_HANDBASE_EE = np.array(_R_HANDBASE_EE)
 
-#: Links that never move (relative to the world) or only spin about the vertical base axis:
-#: their spheres are skipped against the world obstacles (they stand on the pedestal).
-FIXED_HEIGHT_LINKS = ("link_base", "link1")
-
 
 @dataclass(frozen=True)
 class ArmSphere:

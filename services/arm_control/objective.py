@@ -31,9 +31,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bunny.robots.description import FLOOR_Z_M, PEDESTAL_GEOM, TABLE_GEOM
+from bunny.robots.description import FIXED_HEIGHT_LINKS, FLOOR_Z_M, PEDESTAL_GEOM, TABLE_GEOM
 
-from .kinematics import FIXED_HEIGHT_LINKS, ArmKinematics, ArmModel
+from .kinematics import ArmKinematics, ArmModel
 
 #: Static obstacles of the bimanual scene: (centre, half size) boxes [m].
 OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (

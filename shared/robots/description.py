@@ -673,6 +673,9 @@ BIMANUAL_BASE_POS_M: dict[Side, Vec3] = {"left": (0.0, 0.4, 0.0), "right": (0.0,
 #: palm, z towards the fingers) in the hand's ``base`` link frame: the rotation matrix, by rows.
 R_HANDBASE_EE: tuple[Vec3, Vec3, Vec3] = ((0.0, -1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 SCENE_PREFIX: dict[Side, str] = {"left": "left_", "right": "right_"}
+#: Links that move only about the vertical axis on the pedestal (their height is fixed): the
+#: collision checks against the world and the other arm leave their spheres out.
+FIXED_HEIGHT_LINKS: tuple[str, ...] = ("link_base", "link1")
 # Table: top surface at z = 0 (the arm bases' height), from x = 0.3 m to 1.0 m, 1.5 m wide;
 # the arms stand on a pedestal whose top is also at z = 0; the floor is 0.75 m below.
 TABLE_TOP_Z_M = 0.0

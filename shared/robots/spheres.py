@@ -23,6 +23,10 @@ from bunny.messages import SIDES, Side
 from .description import SCENE_PREFIX, Robot, bimanual, robot
 
 SPHERES_FILE = "spheres.yaml"
+#: A pair that never separates further than this over the joint range is the robot's structure
+#: (shoulder spheres two links apart, link 6 beside the thumb's base), not a collision: the
+#: adjacency rule extended by measurement (arm-control's planning model and the clearance referee).
+STRUCTURAL_PAIR_M = 0.08
 _SECTIONS = {
     "arm": ("xarm7",),
     "hand": ("ability_hand_{side}",),

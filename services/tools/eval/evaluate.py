@@ -11,8 +11,8 @@ the task, check success, and measure.
 Metrics per trial: success, time to success, episode length and ΔQpos (as ``bunny report``
 computes them from the recorded episode), and safety events: arm commands the robot-driver
 clamped (outside the joint range, or faster than its speed caps), arm-control holds and safety
-back-offs, and the minimum collision-sphere distance over the trial (self, arm-arm and table; the
-same fine sphere model for both systems).
+back-offs, and the robot's least clearance over the trial (self, arm-arm and table: the robot's own
+collision spheres at its measured joints, ``bunny.robots.clearance``, the same referee for both systems).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ from bunny.messages import (
     ServiceStats,
     Side,
 )
+from bunny.robots.clearance import ArmHandQ, Clearance
 from bunny.stat_names import ArmControlCounter, is_arm_clamp, per_side
 from bunny_services.registry import PIPELINE
 from bunny_services.tools.episodes.report import episode_row
@@ -104,11 +105,11 @@ class _Trace:
 
     def reset(self) -> None:
         with self.lock:
-            self.q: dict[Side, list[np.ndarray]] = {s: [] for s in SIDES}
+            self.q: dict[Side, list[ArmHandQ]] = {s: [] for s in SIDES}
 
     def on_state(self, r: Received[JointState]) -> None:
         with self.lock:
-            self.q[r.msg.side].append(r.msg.arm_q_rad)
+            self.q[r.msg.side].append((r.msg.arm_q_rad, r.msg.hand_q_rad))
 
     def on_stats(self, r: Received[ServiceStats]) -> None:
         with self.lock:
@@ -129,27 +130,6 @@ class _Trace:
                 sum(arm.counters.get(per_side(s, n), 0) for s in SIDES)
                 for n in (ArmControlCounter.HOLD, ArmControlCounter.SAFETY_BACKOFF))
             return np.array([clamped, holds, backoffs], dtype=np.int64)
-
-
-class _SphereCheck:
-    """Minimum collision-sphere distance of both arms (arm-control's fine model and its checks)."""
-
-    def __init__(self) -> None:
-        from bunny_services.arm_control.config import ArmControlConfig
-        from bunny_services.arm_control.controller import ArmController
-
-        cfg = ArmControlConfig.model_validate({"solver": {"kind": "dls"}})
-        self.arms = {s: ArmController(s, cfg) for s in SIDES}
-
-    def min_m(self, q: dict[Side, list[np.ndarray]], every: int = 4) -> float:
-        n = min(len(q["left"]), len(q["right"]))
-        best = math.inf
-        for k in range(0, n, every):
-            for s, o in zip(SIDES, SIDES[::-1], strict=True):
-                fine, _ = self.arms[s].other_spheres(q[o][k])
-                c, _ = self.arms[s].checks(q[s][k], fine)
-                best = min(best, c.min_sphere_m)
-        return best
 
 
 Q = TypeVar("Q", bound=Message)
@@ -291,13 +271,20 @@ class Pipeline:
             q = {s: list(v) for s, v in self.trace.q.items()}
         row = episode_row(Path(status.path))
         return TrialResult(task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len,
-                           row.delta_qpos_rad, clamped, holds, backoffs, _sphere_check().min_m(q),
+                           row.delta_qpos_rad, clamped, holds, backoffs, min_clearance_m(q),
                            list(op.step_log), status.path)
 
 
 @functools.cache
-def _sphere_check() -> _SphereCheck:  # one per process, built on first use (~1 s)
-    return _SphereCheck()
+def _clearance() -> Clearance:  # one per process, built on first use (~2 s)
+    return Clearance()
+
+
+def min_clearance_m(q: dict[Side, list[ArmHandQ]], every: int = 4) -> float:
+    """The robot's least clearance over a trial's measured states (every ``every``-th of them)."""
+    n = min(len(q["left"]), len(q["right"]))
+    return min((_clearance().measure({s: q[s][k] for s in SIDES}).min_m for k in range(0, n, every)),
+               default=math.inf)
 
 
 # ---------------------------------------------------------------------------- the suite
