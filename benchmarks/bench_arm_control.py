@@ -33,10 +33,11 @@ ROWS = {
     "+ collision + singularity": {"collision": True, "environment": True, "singularity": True},
 }
 SOLVERS = {
-    "gauss_newton_c": {"kind": "gauss_newton", "codegen": True},
+    # compiled rows build before they are timed (never the uncompiled solver while gcc runs)
+    "gauss_newton_c": {"kind": "gauss_newton", "codegen": True, "background_build": False},
     "gauss_newton": {"kind": "gauss_newton", "codegen": False},
     "ipopt": {"kind": "ipopt", "codegen": False},
-    "ipopt_c": {"kind": "ipopt", "codegen": True},  # compiled callbacks, IPOPT from the wheel
+    "ipopt_c": {"kind": "ipopt", "codegen": True, "background_build": False},  # compiled callbacks, IPOPT
 }
 
 
@@ -56,6 +57,9 @@ def trajectory(ctl: dict[str, ArmController], ticks: int) -> dict[str, list[np.n
 def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, list]]:
     cfg = ArmControlConfig.model_validate({"terms": row, "solver": solver})
     ctl = {s: ArmController(s, cfg) for s in ("left", "right")}
+    if cfg.solver.codegen and not all(c.solver.compiled and c.measure.compiled for c in ctl.values()):
+        raise SystemExit(f"{cfg.solver.kind} compiled: the library did not build (no C compiler?): "
+                         "not timing the uncompiled solver under its name")
     targets = trajectory(ctl, ticks)
     q = {s: Q_HOME.copy() for s in ctl}
     solve_ms, step_ms, err, iters = [], [], [], []

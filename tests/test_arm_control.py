@@ -301,11 +301,11 @@ def _built_name(build_args: tuple) -> str:  # type: ignore[type-arg]
 
 
 def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    import bunny_services.arm_control.solver as solver_mod
+    import bunny.compiled as compiled_mod
 
     builds = []
-    real_build = solver_mod._build
-    monkeypatch.setattr(solver_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
+    real_build = compiled_mod._build
+    monkeypatch.setattr(compiled_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
     over = {"terms": {"collision": False, "environment": False, "singularity": False}}
     fast = ArmController("left", fast_config(**over))
     cfg = ArmControlConfig.model_validate({**over, "solver": {"codegen": True, "background_build": False,
@@ -325,13 +325,13 @@ def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, mo
 
 
 def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_ipopt(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    import bunny_services.arm_control.solver as solver_mod
+    import bunny.compiled as compiled_mod
     from bunny_services.arm_control import controller as ctl_mod
 
     monkeypatch.setattr(ctl_mod, "_SOLVERS", {})  # fresh solvers: no warm-start state from other tests
     builds = []
-    real_build = solver_mod._build
-    monkeypatch.setattr(solver_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
+    real_build = compiled_mod._build
+    monkeypatch.setattr(compiled_mod, "_build", lambda *a: (builds.append(a), real_build(*a)))
     over = {"terms": {"collision": False, "environment": False, "singularity": True}}  # small: ~1 s of gcc
     plain = ArmController("left",
                           ArmControlConfig.model_validate({**over, "solver": {"kind": "ipopt", "codegen": False}}))
@@ -387,7 +387,7 @@ def test_builds_in_threads_never_change_the_working_directory(tmp_path) -> None:
 
     import casadi as ca
 
-    from bunny_services.arm_control.solver import compile_cached
+    from bunny.compiled import compile_cached
 
     x = ca.SX.sym("x", 40)
     funcs = [ca.Function(f"f{i}", [x], [ca.densify(ca.sin(x) * (i + 1))]) for i in range(4)]
@@ -401,41 +401,61 @@ def test_builds_in_threads_never_change_the_working_directory(tmp_path) -> None:
     assert not (Path(cwd) / "solver.c").exists()
 
 
-def test_a_build_still_lands_in_the_cache_when_its_service_is_killed_mid_compile(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Trials, restarts and Ctrl-C stop services before a ~minute solver build is done: without
-    this, every start began the same build again and ran uncompiled."""
+def test_a_build_dies_with_the_process_that_started_it(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Killed mid-compile (kill -9: no handler runs), its compiler is gone within a second: a
+    benchmark never times rows against a build still running, and nothing half-built lands."""
     import subprocess
     import sys
     import time
 
+    import casadi as ca
     import psutil
 
+    from bunny.compiled import compile_cached
+
     code = ("import casadi as ca, sys, pathlib\n"
-            "from bunny_services.arm_control.solver import compile_cached\n"
+            "from bunny.compiled import compile_cached\n"
             "x = ca.SX.sym('x', 60)\n"
             "y = ca.vertcat(*[ca.sin(x[i]) * ca.cos(x[(i * 7) % 60]) for i in range(60)])\n"
             "f = ca.Function('f', [x], [ca.densify(ca.jacobian(ca.jacobian(ca.sumsqr(y), x), x))])\n"
             "compile_cached(f, 'k', pathlib.Path(sys.argv[1]))\n")
     proc = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)])
     deadline = time.monotonic() + 60
-    while not psutil.Process(proc.pid).children():  # the compiler's shell has started
+    while not (shells := psutil.Process(proc.pid).children()):  # the compiler's shell has started
         assert proc.poll() is None and time.monotonic() < deadline
         time.sleep(0.01)
+    session = shells[0].pid  # the build runs in a session of its own: the shell, gcc, cc1, as
+    time.sleep(0.3)  # gcc under way
     proc.kill()
     proc.wait()
-    lib = tmp_path / "k" / "solver.so"
-    while not lib.exists():
-        assert time.monotonic() < deadline, "the library never appeared"
+    killed = time.monotonic()
+
+    def build_processes() -> list[str]:
+        out = []
+        for p in psutil.process_iter(["name"]):
+            try:
+                if os.getsid(p.pid) == session:
+                    out.append(p.info["name"])
+            except (ProcessLookupError, PermissionError):
+                pass
+        return out
+
+    while left := build_processes():
+        assert time.monotonic() - killed < 2.0, f"still running after its process died: {left}"
         time.sleep(0.05)
-    assert not list((tmp_path / "k").glob("solver_*"))  # its source and temporary library are gone
+    assert not (tmp_path / "k" / "solver.so").exists()
+    x = ca.SX.sym("x", 2)  # the lock is free: the next build goes through
+    assert compile_cached(ca.Function("g", [x], [2 * x]), "k2", tmp_path) is not None
 
 
 def test_without_a_compiler_ipopt_runs_uncompiled(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import bunny.compiled as compiled_mod
     import bunny_services.arm_control.solver as solver_mod
     from bunny_services.arm_control import controller as ctl_mod
 
     monkeypatch.setattr(ctl_mod, "_SOLVERS", {})
-    monkeypatch.setattr(solver_mod, "_compiler", lambda: None)
+    monkeypatch.setattr(solver_mod, "compiler", lambda: None)
+    monkeypatch.setattr(compiled_mod, "compiler", lambda: None)
     over = {"terms": {"collision": False, "environment": False, "singularity": False},
             "weights": {"smooth_per_rad2": 0.0}}  # (the optimum is then the target itself)
     ctl = ArmController("left", ArmControlConfig.model_validate(
@@ -516,11 +536,11 @@ def test_a_non_finite_sphere_measures_nan_and_a_nan_measurement_never_passes_the
 
 
 def test_a_distances_library_that_does_not_build_leaves_the_measurements_to_numpy(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from bunny.compiled import BuildError
     from bunny_services.arm_control import checks
-    from bunny_services.arm_control.solver import SolverBuildError
 
     def broken(*_: object) -> None:
-        raise SolverBuildError("gcc failed on distances.c")
+        raise BuildError("gcc failed on distances.c")
 
     monkeypatch.setattr(checks, "compile_c_file", broken)
     models = arm_models("left")
@@ -743,14 +763,14 @@ def test_a_library_built_for_another_objective_is_refused_not_called(tmp_path) -
     objective changed, as once happened): the signature is checked on load."""
     import casadi as ca
 
-    from bunny_services.arm_control.solver import CFunction, SolverBuildError, compile_cached
+    from bunny.compiled import BuildError, CFunction, compile_cached
 
     x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 4)
     built = ca.Function("f", [x, p], [ca.densify(x * p[:3])])
     lib = compile_cached(built, "k", tmp_path)
     CFunction.load(built, lib)
     p_more = ca.SX.sym("p", 5)  # one parameter more, same name
-    with pytest.raises(SolverBuildError, match="input 1 is 4x1"):
+    with pytest.raises(BuildError, match="input 1 is 4x1"):
         CFunction(ca.Function("f", [x, p_more], [ca.densify(x * p_more[:3])]), lib)
 
 

@@ -23,8 +23,9 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
+from bunny.compiled import BuildError, CFunction, compile_c_file, compile_cached, default_cache_dir
+
 from .objective import FLOOR_Z, HAND_BODY, OBSTACLE_BOXES, hash_model
-from .solver import CFunction, SolverBuildError, compile_c_file, compile_cached, default_cache_dir
 
 if TYPE_CHECKING:
     from .controller import ArmModels
@@ -136,11 +137,11 @@ class Measure:
             h = hashlib.sha256(f"geometry {CHECKS_VERSION} {models.side}".encode() + geometry.serialize().encode())
             for m in (models.fine.model, models.coarse.model):
                 hash_model(h, m)
-            lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir())
+            lib = compile_cached(geometry, h.hexdigest()[:16], cache_dir or default_cache_dir("arm-control"))
             if lib is not None:
                 try:
-                    distances = compile_c_file(DISTANCES_C, cache_dir or default_cache_dir())
-                except SolverBuildError as exc:  # numpy measures the same, slower
+                    distances = compile_c_file(DISTANCES_C, cache_dir or default_cache_dir("arm-control"))
+                except BuildError as exc:  # numpy measures the same, slower
                     log.error("the distances stay in numpy: %s", exc)
                     distances = None
                 return cls(models, CFunction.load(geometry, lib), True, distances)
