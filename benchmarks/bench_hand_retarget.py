@@ -7,7 +7,8 @@
 Everything runs in this one process, pinned to one core (``--cpu``), on the same model (the
 bunny.robots Ability hand; dex-retargeting reads the same model exported as URDF with its
 ``<mimic>`` tags) and the same keypoints: a scripted operator (``bunny.human_hand``) going
-through open, fist, pinch and spread poses at 90 Hz with a slight tremor. Each row is a
+through open, fist, pinch and spread poses at 90 Hz with a slight tremor, then (right hand)
+300 frames of real human motion (``data/human_hand_right_dev.npy``). Each row is a
 warm-started sequence from the open hand; the time is one ``solve`` per frame (the optimiser
 alone: no output filter, for every row). The error is the mean over frames and the five
 wrist -> fingertip vectors of ``|alpha v_i - FK_i(q)|`` in mm, computed with our FK on the
@@ -39,6 +40,8 @@ from bunny_services.hand_retarget.config import HandSpec, SolverSpec, load_hand_
 from bunny_services.hand_retarget.optimizer import VectorRetargeter
 
 PAPER_SPEEDUP = 10.2  # constraints vs reduced, the paper's Tab. 1 (34.98 ms vs 3.43 ms)
+REAL_MOTION = Path(__file__).with_name("data") / "human_hand_right_dev.npy"
+PYTHON_ROW = "(d) reduced, exact law, objective in Python"
 
 
 # --------------------------------------------------------------------------- the operator
@@ -99,6 +102,8 @@ def ours(spec: HandSpec, urdf: str, variant: str, coupling: str, solver: SolverS
          cold: bool = False) -> Callable[[np.ndarray], np.ndarray]:
     """Our retargeter; ``cold``: every frame from the neutral pose (no warm start)."""
     r = VectorRetargeter(spec, urdf, variant=variant, coupling=coupling, solver=solver)  # type: ignore[arg-type]
+    if variant == "reduced" and solver.codegen and not r.compiled:
+        raise SystemExit("the compiled objective did not build (no C compiler?): not timing Python under its name")
     stats = {"failures": 0, "evaluations": 0, "solves": 0}
 
     def solve(target: np.ndarray) -> np.ndarray:
@@ -197,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     default = SolverSpec()
 
     rows: dict[str, dict[str, Any]] = {}
+    real_targets = np.array([judge.target_vectors(k) for k in np.load(REAL_MOTION)]) if args.side == "right" else None
     variants = [("(a) all 10 joints free", "free", "linear"),
                 ("(b) loop joints as constraints, linear law", "constrained", "linear"),
                 ("(b') loop joints as constraints, exact law", "constrained", "exact"),
@@ -209,6 +215,15 @@ def main(argv: list[str] | None = None) -> int:
 
     for label, variant, coupling in variants:
         rows[label] = measured(ours(spec, urdf, variant, coupling, default))
+    python = default.model_copy(update={"codegen": False})
+    rows[PYTHON_ROW] = measured(ours(spec, urdf, "reduced", "exact", python))
+    real: dict[str, dict[str, Any]] = {}
+    if real_targets is not None:  # real human motion (right hand): the harder input
+        for label, variant, coupling in [*variants, (PYTHON_ROW, "reduced", "exact")]:
+            solver = python if label == PYTHON_ROW else default
+            real[label] = run_rows(solve := ours(spec, urdf, variant, coupling, solver), real_targets, judge) | {
+                "failures": solve.stats["failures"],  # type: ignore[attr-defined]
+                "evaluations_per_frame": solve.stats["evaluations"] / solve.stats["solves"]}  # type: ignore[attr-defined]
     cold: dict[str, dict[str, Any]] = {}
     for label, variant, coupling in variants[1:4]:
         cold[label] = measured(ours(spec, urdf, variant, coupling, default, cold=True))
@@ -221,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"dex-retargeting not available: {exc}", file=sys.stderr)
             else:
                 rows["dex-retargeting (vector, mimic)"] = run_rows(solve, targets, judge)
+                if real_targets is not None:
+                    real["dex-retargeting (vector, mimic)"] = run_rows(solve, real_targets, judge)
 
     solvers: dict[str, dict[str, Any]] = {}
     if not args.no_solvers:
@@ -244,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         solvers = {label: {key: float(np.median([r[key] for r in rs])) for key in rs[0]} for label, rs in runs.items()}
 
     b, c = rows["(b) loop joints as constraints, linear law"]["p50_ms"], rows["(c) reduced, linear law"]["p50_ms"]
-    result: dict[str, Any] = {"side": args.side, "frames": args.frames, "cpu": cpu, "rows": rows,
+    result: dict[str, Any] = {"side": args.side, "frames": args.frames, "cpu": cpu, "rows": rows, "real_motion": real,
                               "cold_start": cold, "solvers": solvers, "constraints_over_reduced_p50": b / c,
                               "paper_constraints_over_reduced": PAPER_SPEEDUP, "dex": dex_version}
     dex_row = rows.get("dex-retargeting (vector, mimic)")
@@ -262,6 +279,16 @@ def main(argv: list[str] | None = None) -> int:
         evals = f"{row['evaluations_per_frame']:.1f}" if "evaluations_per_frame" in row else "-"
         print(f"| {label} | {row['p50_ms']:.3f} | {row['p99_ms']:.3f} | {row['error_mm']:.2f} | "
               f"{row['error_real_hand_mm']:.2f} | {evals} | {row.get('failures', '-')} |")
+    if real:
+        print(f"\nreal human motion ({len(real_targets)} MediaPipe frames, benchmarks/data; "  # type: ignore[arg-type]
+              "~3 Vision Pro frames apart):\n")
+        print("| method | p50 ms | p99 ms | vector error mm (as output) | on the real hand (exact linkage) "
+              "| evaluations / frame | failures |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for label, row in real.items():
+            evals = f"{row['evaluations_per_frame']:.1f}" if "evaluations_per_frame" in row else "-"
+            print(f"| {label} | {row['p50_ms']:.3f} | {row['p99_ms']:.3f} | {row['error_mm']:.2f} | "
+                  f"{row['error_real_hand_mm']:.2f} | {evals} | {row.get('failures', '-')} |")
     print("\nwithout warm start (every frame from the open hand):\n")
     print("| method | p50 ms | p99 ms | vector error mm | evaluations / frame |\n| --- | --- | --- | --- | --- |")
     for label, row in cold.items():

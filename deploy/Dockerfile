@@ -5,7 +5,8 @@
 # (the tested set of versions).
 FROM python:3.11-slim-bookworm
 
-# gcc: arm-control compiles its solver to C on first start (cached in $BUNNY_CACHE_DIR);
+# gcc: arm-control and hand-retarget compile their solvers and objectives to C on first start
+# (cached in $BUNNY_CACHE_DIR);
 # libegl1/libgl1: MuJoCo's offscreen cameras (robot-driver, sim.cameras.enabled=true).
 RUN apt-get update \
  && apt-get install -y --no-install-recommends gcc libc6-dev libegl1 libgl1 \

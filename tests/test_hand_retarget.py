@@ -21,7 +21,7 @@ from bunny.robots import (
     pip_linear_joint,
 )
 from bunny_services.hand_retarget.config import HandSpec, SolverSpec, load_hand_spec
-from bunny_services.hand_retarget.coupling import ability_pip
+from bunny_services.hand_retarget.coupling import EXACT_LAWS
 from bunny_services.hand_retarget.filters import LowPass, limit_step
 from bunny_services.hand_retarget.optimizer import VectorRetargeter
 from bunny_services.hand_retarget.retarget import HandChannel
@@ -91,11 +91,11 @@ def test_a_hand_file_with_inconsistent_joints_or_a_bad_rotation_is_rejected() ->
 # ----------------------------------------------------------------------------- couplings
 def test_the_fast_exact_law_matches_the_reference_and_its_derivative_is_right() -> None:
     for q1 in np.linspace(0.0, 1.74, 97):
-        q2, dq2 = ability_pip(float(q1))
+        q2, dq2 = EXACT_LAWS["ability_pip"](float(q1))
         assert q2 == pytest.approx(float(pip_exact_joint(q1, clamp=False)), abs=1e-12)
         assert dq2 == pytest.approx(float(pip_exact_derivative(q1)), abs=1e-12)
         h = 1e-6
-        fd = (ability_pip(q1 + h)[0] - ability_pip(q1 - h)[0]) / (2 * h)
+        fd = (EXACT_LAWS["ability_pip"](q1 + h)[0] - EXACT_LAWS["ability_pip"](q1 - h)[0]) / (2 * h)
         assert dq2 == pytest.approx(fd, abs=1e-7)
 
 
@@ -375,6 +375,68 @@ def test_the_benchmark_runs_and_reports_every_variant(capsys: pytest.CaptureFixt
     assert len(bench.scripted_operator("right", 600)) == 600
     assert bench.main(["--no-dex", "--no-solvers", "--no-pin", "--frames", "60", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert len(out["rows"]) == 5 and out["constraints_over_reduced_p50"] > 0
-    for row in out["rows"].values():
+    assert len(out["rows"]) == 6 and len(out["real_motion"]) == 6 and out["constraints_over_reduced_p50"] > 0
+    for row in [*out["rows"].values(), *out["real_motion"].values()]:
         assert 0 < row["p50_ms"] <= row["p99_ms"] and 0 < row["error_mm"] < 50 and row["failures"] == 0
+
+
+# ----------------------------------------------------------------------------- compiled objective
+@pytest.mark.parametrize("side", SIDES)
+@pytest.mark.parametrize("coupling", ["exact", "linear"])
+def test_the_compiled_objective_equals_the_python_one_value_and_gradient(side: str, coupling: str) -> None:
+    """Everywhere in the box, passive joints clamped at their limits included (x near the edges)."""
+    r = retargeter(side, coupling=coupling)
+    assert r.compiled
+    rng = np.random.default_rng(3)
+    target = r.target_vectors(keypoints(fist(), side))
+    for k in range(60):
+        lo, hi = (r.x_lower - 0.02, r.x_lower + 0.05) if k % 3 == 0 else (r.x_lower, r.x_upper)
+        x, x_prev = np.clip(rng.uniform(lo, hi), r.x_lower, r.x_upper), rng.uniform(r.x_lower, r.x_upper)
+        noisy = target + rng.normal(0, 0.01, target.shape)
+        v_c, g_c = r.objective(x, noisy, x_prev)
+        v_p, g_p = r.python_objective(x, noisy, x_prev)
+        assert v_c == pytest.approx(v_p, rel=1e-12, abs=1e-15)
+        np.testing.assert_allclose(g_c, g_p, rtol=1e-10, atol=1e-13)
+
+
+def test_compiled_and_python_solves_give_the_same_joints() -> None:
+    spec, urdf = spec_and_urdf("right_ability.yaml")
+    fast = VectorRetargeter(spec, urdf)
+    slow = VectorRetargeter(spec, urdf, solver=SolverSpec(codegen=False))
+    assert fast.compiled and not slow.compiled
+    for pose in (open_hand(), fist(), pinch(), spread()):
+        t = fast.target_vectors(keypoints(pose, "right"))
+        a, b = fast.solve(t), slow.solve(t)
+        assert a.success and b.success and a.evaluations == b.evaluations
+        np.testing.assert_allclose(a.q_full, b.q_full, atol=1e-9)
+
+
+def test_without_a_compiler_the_objective_runs_in_python(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import bunny.compiled as compiled_mod
+
+    monkeypatch.setattr(compiled_mod, "compiler", lambda: None)
+    spec, urdf = spec_and_urdf("right_ability.yaml")
+    r = VectorRetargeter(spec, urdf, solver=SolverSpec(cache_dir=str(tmp_path)))
+    assert not r.compiled and not list(tmp_path.iterdir())
+    assert r.solve(r.target_vectors(keypoints(fist(), "right"))).success
+
+
+# ----------------------------------------------------------------------------- real human motion
+REAL_MOTION = Path(__file__).parents[1] / "benchmarks" / "data" / "human_hand_right_dev.npy"
+
+
+def test_real_human_motion_is_retargeted_within_bounds_limits_and_coupling() -> None:
+    """300 frames of a real right hand (MediaPipe, benchmarks/data): motion no script produced,
+    ~3 Vision Pro frames apart. Every solve succeeds, every output is inside its limits with its
+    PIPs on the four-bar, and the fingertip vectors stay close (today 17.8 mm mean)."""
+    keypoints_mano = np.load(REAL_MOTION)
+    assert keypoints_mano.shape == (300, 21, 3)
+    r = retargeter("right")
+    errors_m = []
+    for kp in keypoints_mano:
+        t = r.target_vectors(kp)
+        sol = r.solve(t)
+        assert sol.success, sol.status
+        passive_ok(r, sol.q_full, "exact")
+        errors_m.append(np.linalg.norm(r.robot_vectors(sol.q_full) - t, axis=1).mean())
+    assert np.mean(errors_m) < 0.020 and np.max(errors_m) < 0.045

@@ -1,30 +1,64 @@
-"""Scalar, allocation-free coupling laws for the per-evaluation hot path.
+"""Coupling laws of the passive joints: a float path for the optimiser's Python objective and a
+symbolic one for its compiled objective, the same law.
 
-The optimiser evaluates each law several hundred times a second per finger, so it uses the
-float path of :mod:`bunny.robots.coupling` (``pip_exact_scalar``, no numpy) in joint
-coordinates; the linear law is built from its multiplier and offset.
+The float path (``law(q)``: value and slope, no numpy) is :mod:`bunny.robots.coupling`'s scalar
+form in joint coordinates; ``law.expr(q)`` writes the same formula on a CasADi symbol, which the
+compiled objective differentiates.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
 
-from bunny.robots import PIP_LINEAR_OFFSET_RAD, pip_exact_scalar
+import casadi as ca
 
-#: A coupling law: q_source -> (q_passive, d q_passive / d q_source), joint coordinates, unclamped.
-Law = Callable[[float], tuple[float, float]]
-
-def ability_pip(q1: float) -> tuple[float, float]:
-    """Exact four-bar law in joint coordinates: (q2_joint, d q2 / d q1), unclamped."""
-    q2_abs, dq2 = pip_exact_scalar(q1)
-    return q2_abs - PIP_LINEAR_OFFSET_RAD, dq2
+from bunny.robots import PIP_LINEAR_OFFSET_RAD, pip_exact_scalar, pip_exact_xp
 
 
-def linear(multiplier: float, offset_rad: float) -> Law:
+class Law(Protocol):
+    """q_source -> (q_passive, d q_passive / d q_source), joint coordinates, unclamped."""
+
+    def __call__(self, q: float) -> tuple[float, float]: ...
+
+    def expr(self, q: ca.SX) -> ca.SX:
+        """q_passive of a symbolic q_source (the same law)."""
+        ...
+
+
+@dataclass(frozen=True)
+class Linear:
     """``q = multiplier * q_source + offset_rad``."""
-    def law(q: float) -> tuple[float, float]:
-        return multiplier * q + offset_rad, multiplier
-    return law
+
+    multiplier: float
+    offset_rad: float
+
+    def __call__(self, q: float) -> tuple[float, float]:
+        return self.multiplier * q + self.offset_rad, self.multiplier
+
+    def expr(self, q: ca.SX) -> ca.SX:
+        return self.multiplier * q + self.offset_rad
 
 
-EXACT_LAWS: dict[str, Law] = {"ability_pip": ability_pip}
+class _CasadiMath:
+    """The math namespace of :func:`bunny.robots.pip_exact_xp` on CasADi symbols."""
+
+    cos, sin, sqrt, atan2 = ca.cos, ca.sin, ca.sqrt, ca.atan2
+
+    @staticmethod
+    def hypot(a: Any, b: Any) -> Any:
+        return ca.sqrt(a * a + b * b)
+
+
+class AbilityPip:
+    """Exact four-bar law of the Ability Hand's PIPs in joint coordinates."""
+
+    def __call__(self, q: float) -> tuple[float, float]:
+        q2_abs, dq2 = pip_exact_scalar(q)
+        return q2_abs - PIP_LINEAR_OFFSET_RAD, dq2
+
+    def expr(self, q: ca.SX) -> ca.SX:
+        return pip_exact_xp(q, _CasadiMath)[0] - PIP_LINEAR_OFFSET_RAD
+
+
+EXACT_LAWS: dict[str, Law] = {"ability_pip": AbilityPip()}

@@ -20,13 +20,17 @@ fixed base frame) and are exactly the gradient of the value returned. No finite 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import nlopt
 import numpy as np
 import pinocchio as pin
 
+from bunny.compiled import default_cache_dir
+
+from . import compiled
 from .config import CouplingLaw, HandSpec, SolverSpec, Variant
-from .coupling import EXACT_LAWS, Law, linear
+from .coupling import EXACT_LAWS, Law, Linear
 
 _ALGORITHMS = {"slsqp": nlopt.LD_SLSQP, "lbfgs": nlopt.LD_LBFGS, "mma": nlopt.LD_MMA}
 
@@ -83,7 +87,7 @@ class VectorRetargeter:
             if self.coupling == "exact" and p.exact_law is not None:
                 law = EXACT_LAWS[p.exact_law]
             else:
-                law = linear(p.multiplier, p.offset_rad)
+                law = Linear(p.multiplier, p.offset_rad)
             self._couplings.append((q_index(p.joint), active_pos[p.source], law))
 
         # Keypoint vectors: frames (unique), their ids, the pairs, the weights.
@@ -131,6 +135,15 @@ class VectorRetargeter:
         self._target = np.zeros((len(spec.vectors), 3))
         self._x_prev = self._x_last.copy()
         self._best: tuple[float, np.ndarray | None] = (np.inf, None)
+        self._compiled: compiled.Objective | None = None
+        if variant == "reduced" and self.solver.codegen:
+            cache = Path(self.solver.cache_dir) if self.solver.cache_dir else default_cache_dir("hand-retarget")
+            self._compiled = compiled.build(self, cache)
+
+    @property
+    def compiled(self) -> bool:
+        """True when the objective runs as generated C (else in Python: the same values)."""
+        return self._compiled is not None
 
     # ----------------------------------------------------------------------- kinematics
     def _x_neutral(self) -> np.ndarray:
@@ -201,7 +214,13 @@ class VectorRetargeter:
 
     # ----------------------------------------------------------------------- objective
     def objective(self, x: np.ndarray, target: np.ndarray, x_prev: np.ndarray) -> tuple[float, np.ndarray]:
-        """(L(x), dL/dx) of Eq. 1 for the current variant."""
+        """(L(x), dL/dx) of Eq. 1 for the current variant (compiled where it is)."""
+        if self._compiled is not None:
+            return self._compiled(x, target, x_prev)
+        return self.python_objective(x, target, x_prev)
+
+    def python_objective(self, x: np.ndarray, target: np.ndarray, x_prev: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`objective` on Pinocchio in Python: the specification the compiled one is tested against."""
         q = self._q
         q[self._x_idx] = x
         reduced = self.variant == "reduced"
@@ -224,12 +243,17 @@ class VectorRetargeter:
     def _nlopt_objective(self, x: np.ndarray, grad: np.ndarray) -> float:
         # Scaled so its Hessian is O(1): the quasi-Newton solvers start from the identity, and
         # unscaled (m^2, Hessian ~1e-3) their first steps are tiny and trip the x tolerance.
-        value, g = self.objective(x, self._target, self._x_prev)
-        if grad.size:
-            grad[:] = self.solver.objective_scale * g
-        if value < self._best[0]:
-            self._best = (value, x.copy())
-        return self.solver.objective_scale * value
+        scale = self.solver.objective_scale
+        if self._compiled is not None:  # the hot path: the solve's target and x_prev are set
+            scaled = self._compiled.value_into(x, grad, scale)
+        else:
+            value, g = self.objective(x, self._target, self._x_prev)
+            scaled = scale * value
+            if grad.size:
+                grad[:] = scale * g
+        if scaled < self._best[0]:
+            self._best = (scaled, x.copy())
+        return scaled
 
     def _constraints(self, result: np.ndarray, x: np.ndarray, grad: np.ndarray) -> None:
         """h_j(x) = q_passive_j - c_j(q_source_j) = 0 (constrained variant), x in pinocchio order."""
@@ -276,6 +300,8 @@ class VectorRetargeter:
         """
         self._target = np.asarray(target, dtype=float)
         self._x_prev = self._x_last
+        if self._compiled is not None:
+            self._compiled.set_solve(self._target, self._x_prev)
         x0 = np.clip(self._x_last, self.x_lower, self.x_upper)
         self._best = (np.inf, None)
         try:
@@ -285,7 +311,8 @@ class VectorRetargeter:
             cost = self._opt.last_optimum_value() / self.solver.objective_scale
         except nlopt.RoundoffLimited:
             # SLSQP's "more than 3 iterations without progress": the best point seen is good.
-            x, success, status, cost = self._best[1], self._best[1] is not None, "roundoff", self._best[0]
+            x, success, status = self._best[1], self._best[1] is not None, "roundoff"
+            cost = self._best[0] / self.solver.objective_scale
         except Exception as exc:  # any solver or model error: the caller holds its last command
             x, success, status, cost = None, False, f"error: {type(exc).__name__}: {exc}", float("inf")
         evaluations = int(self._opt.get_numevals())
@@ -293,10 +320,13 @@ class VectorRetargeter:
             return Solution(np.full(len(self._active_idx), np.nan), np.full(self.model.nq, np.nan),
                             False, float("inf"), evaluations, status if x is None else "non-finite")
         x = np.clip(np.asarray(x, dtype=float), self.x_lower, self.x_upper)
-        q = np.zeros(self.model.nq)
-        q[self._x_idx] = x
-        if self.variant != "free":  # the real hand follows its linkage: project onto the coupling
-            self._couple(q, q[self._active_idx])
+        if self._compiled is not None:  # the same projection onto the coupling, compiled
+            q = self._compiled.joints(x)
+        else:
+            q = np.zeros(self.model.nq)
+            q[self._x_idx] = x
+            if self.variant != "free":  # the real hand follows its linkage: project onto the coupling
+                self._couple(q, q[self._active_idx])
         if success:
             self._x_last = x
         return Solution(q[self._active_idx].copy(), q[self._full_idx].copy(), success, float(cost),

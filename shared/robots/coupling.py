@@ -42,6 +42,7 @@ __all__ = [
     "pip_exact_derivative",
     "pip_exact_joint",
     "pip_exact_scalar",
+    "pip_exact_xp",
     "pip_linear",
     "pip_linear_derivative",
     "pip_linear_joint",
@@ -89,6 +90,13 @@ def _linkage_xy(q1: Any, xp: Any) -> tuple[Any, Any]:
     q2 = (q2 + math.pi) % (2 * math.pi) - math.pi
     dq2 = (wx * dwy - wy * dwx) / (wx * wx + wy * wy) - 1.0
     return q2, dq2
+
+
+def pip_exact_xp(q1: Any, xp: Any) -> tuple[Any, Any]:
+    """(q2_abs, d q2_abs / d q1) of the exact law in any math namespace with ``cos``, ``sin``,
+    ``hypot``, ``sqrt`` and ``atan2`` (``math``, ``numpy``, or one over CasADi symbols: the
+    compiled retargeting objective writes the same law as the float path)."""
+    return _linkage_xy(q1, xp)
 
 
 def _linkage(q1: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
