@@ -176,6 +176,16 @@ def dex(spec: HandSpec, side: str, workdir: Path) -> tuple[Callable[[np.ndarray]
     return solve, version
 
 
+def print_table(rows: dict[str, dict[str, Any]]) -> None:
+    print("| method | p50 ms | p99 ms | vector error mm (as output) | on the real hand (exact linkage) "
+          "| evaluations / frame | failures |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for label, row in rows.items():
+        evals = f"{row['evaluations_per_frame']:.1f}" if "evaluations_per_frame" in row else "-"
+        print(f"| {label} | {row['p50_ms']:.3f} | {row['p99_ms']:.3f} | {row['error_mm']:.2f} | "
+              f"{row['error_real_hand_mm']:.2f} | {evals} | {row.get('failures', '-')} |")
+
+
 # --------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -272,23 +282,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result, indent=2))
         return 0
     print(f"hand retargeting, {args.side} Ability hand, {args.frames} frames, one core (cpu {cpu})\n")
-    print("| method | p50 ms | p99 ms | vector error mm (as output) | on the real hand (exact linkage) "
-          "| evaluations / frame | failures |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for label, row in rows.items():
-        evals = f"{row['evaluations_per_frame']:.1f}" if "evaluations_per_frame" in row else "-"
-        print(f"| {label} | {row['p50_ms']:.3f} | {row['p99_ms']:.3f} | {row['error_mm']:.2f} | "
-              f"{row['error_real_hand_mm']:.2f} | {evals} | {row.get('failures', '-')} |")
+    print_table(rows)
     if real:
-        print(f"\nreal human motion ({len(real_targets)} MediaPipe frames, benchmarks/data; "  # type: ignore[arg-type]
-              "~3 Vision Pro frames apart):\n")
-        print("| method | p50 ms | p99 ms | vector error mm (as output) | on the real hand (exact linkage) "
-              "| evaluations / frame | failures |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
-        for label, row in real.items():
-            evals = f"{row['evaluations_per_frame']:.1f}" if "evaluations_per_frame" in row else "-"
-            print(f"| {label} | {row['p50_ms']:.3f} | {row['p99_ms']:.3f} | {row['error_mm']:.2f} | "
-                  f"{row['error_real_hand_mm']:.2f} | {evals} | {row.get('failures', '-')} |")
+        print(f"\nreal human motion ({REAL_MOTION.name}: MediaPipe, ~3 Vision Pro frames apart):\n")
+        print_table(real)
     print("\nwithout warm start (every frame from the open hand):\n")
     print("| method | p50 ms | p99 ms | vector error mm | evaluations / frame |\n| --- | --- | --- | --- | --- |")
     for label, row in cold.items():
