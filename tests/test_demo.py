@@ -56,3 +56,20 @@ def test_a_service_that_fails_at_start_stops_the_demo_within_seconds_naming_it_a
     assert took_s < 45, took_s  # not the 90 s start-up wait (7-9 s measured)
     assert "AttributeError" not in out.stderr  # a half-started service closes cleanly
     assert not list(tmp_path.iterdir())  # no episode was started
+
+
+def test_the_summary_says_which_speed_targets_are_met() -> None:
+    from bunny_services.tools.demo import targets
+
+    s = {"latency_ms": {"hand": {"p50": 2.5, "p99": 9.0}, "arm": {"p50": 4.0, "p99": 12.0}},
+         "poses_applied": {"hand": {"applied_pct": 99.7}, "arm": {"applied_pct": 99.0}},
+         "cpu_percent": {"pose-bridge": 10.0, "hand-retarget": 10.0, "arm-control": 25.0, "robot-driver": 40.0}}
+    t = targets(s, realtime=False)
+    assert t["hand p50 ms"]["met"] and t["hand p99 ms"]["met"] and t["hand poses applied %"]["met"]
+    assert not t["arm p50 ms"]["met"] and not t["arm p99 ms"]["met"] and not t["arm poses applied %"]["met"]
+    assert t["control path cpu %"] == {"measured": 45.0, "target": "≤ 40", "met": False}
+    assert t["all cpu %"]["met"]  # 85 %
+    strict = targets(s, realtime=True)  # --realtime: p50 <= 2 ms, p99 <= 5 ms
+    assert not strict["hand p50 ms"]["met"] and not strict["hand p99 ms"]["met"]
+    s["latency_ms"]["hand"]["p50"] = float("nan")
+    assert not targets(s, realtime=False)["hand p50 ms"]["met"]

@@ -241,6 +241,8 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         summary["exit_codes"] = sup.stop()
         shutil.rmtree(tmp, ignore_errors=True)
     summary["ok"] = _ok(summary)
+    if "latency_ms" in summary:
+        summary["targets"] = targets(summary, realtime=realtime)
     return summary
 
 
@@ -313,6 +315,35 @@ def _ok(s: dict[str, Any]) -> bool:
             and all(code in (0, -15) for code in s["exit_codes"].values()))
 
 
+#: The pipeline's speed targets (benchmarks, not tests: a loaded machine misses them without a
+#: fault): end to end latency p50 / p99 per path (normal priority, and with ``--realtime``), new
+#: poses applied on both sides, and CPU in % of one core.
+LATENCY_TARGETS_MS = {False: (3.0, 10.0), True: (2.0, 5.0)}
+APPLIED_TARGET_PCT = 99.5
+CONTROL_PATH = ("pose-bridge", "hand-retarget", "arm-control")
+CPU_TARGETS_PCT = {"control path": 40.0, "all": 100.0}
+
+
+def targets(s: dict[str, Any], *, realtime: bool) -> dict[str, dict[str, Any]]:
+    """Each target with what was measured and whether it is met."""
+    p50_max, p99_max = LATENCY_TARGETS_MS[realtime]
+    out: dict[str, dict[str, Any]] = {}
+
+    def check(name: str, measured: float | None, limit: float, at_least: bool = False) -> None:
+        met = measured is not None and measured == measured and (measured >= limit if at_least else measured <= limit)
+        out[name] = {"measured": measured, "target": f"{'≥' if at_least else '≤'} {limit:g}", "met": met}
+
+    for path in ("hand", "arm"):
+        lat = s["latency_ms"][path]
+        check(f"{path} p50 ms", lat["p50"], p50_max)
+        check(f"{path} p99 ms", lat["p99"], p99_max)
+        check(f"{path} poses applied %", s["poses_applied"][path]["applied_pct"], APPLIED_TARGET_PCT, at_least=True)
+    cpu = s["cpu_percent"]
+    check("control path cpu %", sum(cpu.get(n, 0.0) for n in CONTROL_PATH), CPU_TARGETS_PCT["control path"])
+    check("all cpu %", sum(cpu.values()), CPU_TARGETS_PCT["all"])
+    return out
+
+
 def _fmt(x: float | None, unit: str = "") -> str:
     return "-" if x is None or x != x else f"{x:.2f}{unit}"
 
@@ -344,6 +375,10 @@ def _print(s: dict[str, Any]) -> None:
              if s["emulated_glove"]
              else "none (needs a checkout's firmware/ and the AVR toolchain: bash firmware/ci.sh)"))
     print(f"cpu (% of a core) {s['cpu_percent']}")
+    if "targets" in s:
+        print("targets           " + "\n                  ".join(
+            f"{name:<24} {_fmt(t['measured'])} ({t['target']}): {'met' if t['met'] else 'NOT MET'}"
+            for name, t in s["targets"].items()))
     print("scheduling        " + ", ".join(f"{name} {'/'.join(f'{n}×{p}' for p, n in threads.items())}"
                                            for name, threads in s.get("scheduling", {}).items()))
     if any(s["rejections"].values()):
