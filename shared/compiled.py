@@ -98,7 +98,7 @@ def _check_signature(so: ctypes.CDLL, fn: ca.Function, lib: Path) -> None:
     n_in.restype = n_out.restype = ctypes.c_longlong
     if (n_in(), n_out()) != (fn.n_in(), fn.n_out()):
         raise BuildError(f"{lib}: {name} has {n_in()} inputs and {n_out()} outputs, "
-                               f"not {fn.n_in()} and {fn.n_out()}")
+                         f"not {fn.n_in()} and {fn.n_out()}")
     for kind, expected in (("in", fn.sparsity_in), ("out", fn.sparsity_out)):
         sparsity = getattr(so, f"{name}_sparsity_{kind}")
         sparsity.restype = ctypes.POINTER(ctypes.c_longlong)
@@ -112,7 +112,7 @@ def _check_signature(so: ctypes.CDLL, fn: ca.Function, lib: Path) -> None:
             want = expected(i)
             if (rows, cols, nnz) != (want.size1(), want.size2(), want.nnz()):
                 raise BuildError(f"{lib}: {name} {kind}put {i} is {rows}x{cols} (nnz {nnz}), "
-                                       f"not {want.size1()}x{want.size2()} (nnz {want.nnz()})")
+                                 f"not {want.size1()}x{want.size2()} (nnz {want.nnz()})")
 
 
 class CFunction:
@@ -121,8 +121,11 @@ class CFunction:
     Through ``ca.external`` each call converts every input and output between numpy and DM
     (~10 µs an output: more than a small kinematics function computes). Here the generated
     entry point reads and writes numpy memory directly. Dense inputs and outputs only
-    (``ca.densify`` them when building). Inputs not passed keep the function's defaults. Calls
-    are serialised by a lock; results are copies. Get one with :meth:`load`.
+    (``ca.densify`` them when building). Inputs not passed keep what was last written (at first
+    the function's defaults). Calls are serialised by a lock; results are copies. A generated
+    solver keeps state in the library's static memory: get it with :meth:`load` (one per library
+    and process). A plain function has none, so a caller may own an instance and call
+    :meth:`evaluate` on its buffers.
     """
 
     def __init__(self, fn: ca.Function, lib: Path) -> None:
@@ -180,14 +183,11 @@ class CFunction:
             for buf, flat, x in zip(self._ins, self._flat_ins, inputs):  # noqa: B905 (the rest keep theirs)
                 if isinstance(x, np.ndarray) and x.shape == flat.shape:
                     flat[:] = x  # a vector: straight into the column-major buffer
-                elif isinstance(x, np.ndarray) and x.shape == buf.shape:
-                    buf[...] = x
                 else:
                     buf[...] = np.reshape(x, buf.shape, order="F")
             if self._eval(*self._call_args) != 0:
                 raise RuntimeError(f"{self._name} failed")
             return [o.copy() for o in self._outs]
-
 
     @property
     def inputs(self) -> list[np.ndarray]:
@@ -221,8 +221,8 @@ def _build(fn: ca.Function | None, folder: Path, lib: Path,
     if cc is None:
         raise BuildError("no C compiler (gcc/cc) on PATH")
     t0 = time.monotonic()
-    # This builder's own file names: a service stopped mid-build leaves its compiler running
-    # while the next start builds again.
+    # This builder's own file names: a build killed with its process leaves them behind, and
+    # the next builder must not write over another's.
     src, tmp = folder / f"solver_{os.getpid()}.c", folder / f"solver_{os.getpid()}.so"  # (C names)
     source(fn, src)
     # The compiler runs in a session of its own under a shell that watches this process: if it

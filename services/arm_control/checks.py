@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from bunny.compiled import BuildError, CFunction, compile_c_file, compile_cached, default_cache_dir
+from bunny.robots.clearance import box_sdf
 
 from .objective import FLOOR_Z, HAND_BODY, OBSTACLE_BOXES, hash_model
 
@@ -50,11 +51,6 @@ class Measurement:
     T_world_ee: np.ndarray  # (4, 4)
 
 
-def _box_sdf_np(c: np.ndarray, center: tuple, half: tuple) -> np.ndarray:
-    d = np.abs(c - np.asarray(center)) - np.asarray(half)
-    return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
-
-
 def _hand_pairs(models: ArmModels) -> np.ndarray:
     """(moving fine spheres, fine spheres of the other arm): True where both are on the hand
     (both arms' sphere lists have the same layout)."""
@@ -72,7 +68,7 @@ def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray |
     d_self = np.linalg.norm(C[pi] - C[pj], axis=1) - r[pi] - r[pj]
     mv = models.moving_fine
     Cm, rm = C[mv], r[mv]
-    d_env = np.concatenate([_box_sdf_np(Cm, c, h) - rm for c, h in OBSTACLE_BOXES] + [Cm[:, 2] - FLOOR_Z - rm])
+    d_env = np.concatenate([box_sdf(Cm, c, h) - rm for c, h in OBSTACLE_BOXES] + [Cm[:, 2] - FLOOR_Z - rm])
     d_other = d_hand = np.array([np.inf])
     if other_fine is not None:
         d = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2) - rm[:, None] - other_fine[None, :, 3])

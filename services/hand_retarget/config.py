@@ -148,8 +148,8 @@ class SolverSpec(_Strict):
     xtol_abs_rad: float = Field(default=1e-4, gt=0, description="Stop when no joint moves more (rad)")
     constraint_tol: float = Field(default=1e-7, gt=0, description="Equality tolerance (constrained variant)")
     codegen: bool = Field(default=True, description="The reduced objective as generated C, compiled once per "
-                          "machine (a few seconds of gcc on first use); false, or no C compiler: in Python, "
-                          "the same values ~50x slower")
+                          "machine (~0.3 s of gcc on first use); false, or no C compiler: in Python, the "
+                          "same values, ~4x slower per solve")
     cache_dir: str | None = Field(default=None, description="Compiled objectives (default: "
                                   "$BUNNY_CACHE_DIR/hand-retarget, else ~/.cache/bunny/hand-retarget)")
 

@@ -247,7 +247,7 @@ class VectorRetargeter:
         if self._compiled is not None:  # the hot path: the solve's target and x_prev are set
             scaled = self._compiled.value_into(x, grad, scale)
         else:
-            value, g = self.objective(x, self._target, self._x_prev)
+            value, g = self.python_objective(x, self._target, self._x_prev)
             scaled = scale * value
             if grad.size:
                 grad[:] = scale * g

@@ -19,9 +19,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 from bunny.messages import SIDES, Side
 
+from . import load_pinocchio
 from .description import (
     ARM_JOINT_NAMES,
     BIMANUAL_BASE_POS_M,
@@ -57,11 +59,6 @@ class _Side:
     """One arm and hand: its spheres in world coordinates at (arm q, hand q)."""
 
     def __init__(self, side: Side) -> None:
-        import pinocchio as pin
-
-        from . import load_pinocchio
-
-        self._pin = pin
         self.model = load_pinocchio("arm_hand", side)
         self.data = self.model.createData()
         names = (*ARM_JOINT_NAMES, *HAND_JOINT_NAMES)
@@ -99,13 +96,14 @@ class _Side:
         """(n, 3) sphere centres in the world frame."""
         q = np.zeros(self.model.nq)
         q[self.idx_q] = np.concatenate([np.asarray(arm_q_rad, float), np.asarray(hand_q_rad, float)])
-        self._pin.framesForwardKinematics(self.model, self.data, q)
+        pin.framesForwardKinematics(self.model, self.data, q)
         R = np.array([self.data.oMf[f].rotation for f in self.frames])[self.frame_of]
         p = np.array([self.data.oMf[f].translation for f in self.frames])[self.frame_of]
         return np.einsum("nij,nj->ni", R, self.center_link_m) + p + self.p_world_base
 
 
-def _box_sdf(c: np.ndarray, center: tuple[float, ...], half: tuple[float, ...]) -> np.ndarray:
+def box_sdf(c: np.ndarray, center: tuple[float, ...], half: tuple[float, ...]) -> np.ndarray:
+    """Signed distance [m] of points ``c`` (..., 3) to an axis-aligned box (negative inside)."""
     d = np.abs(c - np.asarray(center)) - np.asarray(half)
     return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
 
@@ -130,7 +128,7 @@ class Clearance:
             d = np.linalg.norm(c[i] - c[j], axis=1) - side.radius_m[i] - side.radius_m[j]
             self_m = min(self_m, float(d.min()))
             cm, rm = c[side.moving], side.radius_m[side.moving]
-            d_env = [_box_sdf(cm, g.center_m, g.half_size_m) - rm for g in (TABLE_GEOM, PEDESTAL_GEOM)]
+            d_env = [box_sdf(cm, g.center_m, g.half_size_m) - rm for g in (TABLE_GEOM, PEDESTAL_GEOM)]
             env_m = min(env_m, *(float(x.min()) for x in d_env), float((cm[:, 2] - FLOOR_Z_M - rm).min()))
         left, right = self._sides["left"], self._sides["right"]
         cl, cr = C["left"][left.moving], C["right"][right.moving]
