@@ -785,6 +785,37 @@ def test_the_cache_key_follows_the_objective_itself() -> None:
     assert c.fingerprint() != a.fingerprint()
 
 
+# A side grasp of the pour's cup (a recorded trial): the right hand low beside it, the wrist above
+# the table. The fine spheres are 25 mm off the table (beyond the hinge's 15 mm); link 6's coarse
+# enclosing sphere is 5 mm off it.
+Q_SIDE_GRASP = np.array([0.4505, 0.7167, -0.1128, 1.0161, -2.758, 1.2569, -0.0452])
+
+
+def test_the_table_hinge_sees_the_wrist_by_its_fine_spheres() -> None:
+    """The wrist's coarse sphere would hold the hand above a grasp the robot can make safely."""
+    import casadi as ca
+
+    from bunny.robots.clearance import box_sdf
+    from bunny_services.arm_control.checks import OBSTACLE_BOXES
+    from bunny_services.arm_control.objective import SCALAR_PARAMS, ProblemSpec, build_problem, pack_params
+
+    models = arm_models("right")
+    coarse = np.asarray(models.coarse.centers_world(Q_SIDE_GRASP))
+    radii = np.asarray(models.coarse.radii_m).ravel()
+    wrist = [i for i, s in enumerate(models.coarse.model.spheres) if s.link == "link6"]
+    gap_m = min(float(box_sdf(coarse[i], c, h)) - radii[i] for i in wrist for c, h in OBSTACLE_BOXES)
+    cfg = ArmControlConfig()
+    act_env_m = cfg.safety.env_margin_m + cfg.safety.env_activation_m
+    assert gap_m < act_env_m  # the coarse sphere is inside the table's hinge ...
+    ctl = ArmController("right", fast_config())
+    assert ctl.checks(Q_SIDE_GRASP, None)[0].env_m > act_env_m  # ... the robot's own spheres are not
+    prob = build_problem(models.fine, models.coarse, ProblemSpec("right", False, True, False))
+    scalars = dict.fromkeys(SCALAR_PARAMS, 0.0) | {"w_env": 1.0, "d_act_env_m": act_env_m}
+    p = pack_params(q_prev=Q_SIDE_GRASP, T_target=np.eye(4), scalars=scalars, other_spheres=None, n_other=0)
+    env_cost = float(ca.Function("f", [prob.x, prob.p], [prob.f])(Q_SIDE_GRASP, p))
+    assert env_cost == 0.0
+
+
 # ----------------------------------------------------------------------------- goal speed
 def test_goal_speed_caps_how_far_each_frame_aims_but_the_arm_still_arrives() -> None:
     ctl = ArmController("left", fast_config(solver={"codegen": False, "goal_speed_m_s": 0.2,

@@ -13,7 +13,8 @@ The default forms are sums of squared residuals ``L = Σ r_k(q)²`` so a Gauss-N
   one object with the other hand: pairs of a hand with the other arm's links start at the shorter
   ``d_act_hand``, and the two hands have no hinge (the safety filter keeps their fine spheres
   ``hand_margin_m`` apart).
-- environment: ``r_j = √w_env max(0, d_act_env − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor.
+- environment: ``r_j = √w_env max(0, d_act_env − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor
+  (the fine spheres of the hand and the wrist, ``NEAR_TABLE_BODIES``; the coarse ones elsewhere).
 - singularity: ``r = √w_sin · a · max(0, 1 − m(q)/λ)``, ``m = √det(JJᵀ)``; ``a`` ∈ {0, 1} is set per
   solve from σ_min(J(q_prev)) < s_low (the paper's trigger).
 
@@ -43,6 +44,10 @@ OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, floa
 FLOOR_Z = FLOOR_Z_M
 #: The moving body that carries the hand (its spheres ride on joint 7).
 HAND_BODY = "link7"
+#: Bodies that work at the table (the hand, and the wrist above it in a side grasp): their fine
+#: spheres enter the environment term. Link 6's coarse sphere (7 cm) reached the table's hinge
+#: 15 mm before its fine ones (31 mm): it held the hand a centimetre or more above a cup's grasp.
+NEAR_TABLE_BODIES = (HAND_BODY, "link6")
 
 #: Names of the scalar parameters, in order, after q_prev (7), p_t (3), R_t (9, column-major).
 SCALAR_PARAMS = ("w_pos", "w_rot", "w_smooth", "w_col", "w_env", "w_sin", "sin_active",
@@ -157,10 +162,11 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
         else:
             scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
     if spec.environment:
-        # The hand works at the table: its coarse enclosing spheres (up to 7 cm) would hold it
-        # centimetres above it, so the hand (body link7) uses the fine spheres the safety check uses.
+        # The hand works at the table: its and the wrist's coarse enclosing spheres (up to 7 cm) would
+        # hold it centimetres above it, so those bodies use the fine spheres the safety check uses.
         envs = []
-        for kinematics, use in ((coarse, lambda s: s.body != HAND_BODY), (kin, lambda s: s.body == HAND_BODY)):
+        for kinematics, use in ((coarse, lambda s: s.body not in NEAR_TABLE_BODIES),
+                                (kin, lambda s: s.body in NEAR_TABLE_BODIES)):
             for i, s in enumerate(kinematics.model.spheres):
                 if s.link in FIXED_HEIGHT_LINKS or not use(s):
                     continue
