@@ -791,7 +791,7 @@ def test_the_cache_key_follows_the_objective_itself() -> None:
 Q_SIDE_GRASP = np.array([0.4505, 0.7167, -0.1128, 1.0161, -2.758, 1.2569, -0.0452])
 
 
-def test_the_table_hinge_sees_the_wrist_by_its_fine_spheres() -> None:
+def test_the_table_hinge_sees_the_wrist_by_its_fine_spheres(arms) -> None:  # type: ignore[no-untyped-def]
     """The wrist's coarse sphere would hold the hand above a grasp the robot can make safely."""
     import casadi as ca
 
@@ -799,15 +799,14 @@ def test_the_table_hinge_sees_the_wrist_by_its_fine_spheres() -> None:
     from bunny_services.arm_control.checks import OBSTACLE_BOXES
     from bunny_services.arm_control.objective import SCALAR_PARAMS, ProblemSpec, build_problem, pack_params
 
-    models = arm_models("right")
+    ctl = arms["right"]
+    models = ctl.models
     coarse = np.asarray(models.coarse.centers_world(Q_SIDE_GRASP))
     radii = np.asarray(models.coarse.radii_m).ravel()
     wrist = [i for i, s in enumerate(models.coarse.model.spheres) if s.link == "link6"]
     gap_m = min(float(box_sdf(coarse[i], c, h)) - radii[i] for i in wrist for c, h in OBSTACLE_BOXES)
-    cfg = ArmControlConfig()
-    act_env_m = cfg.safety.env_margin_m + cfg.safety.env_activation_m
+    act_env_m = ctl.config.safety.env_margin_m + ctl.config.safety.env_activation_m
     assert gap_m < act_env_m  # the coarse sphere is inside the table's hinge ...
-    ctl = ArmController("right", fast_config())
     assert ctl.checks(Q_SIDE_GRASP, None)[0].env_m > act_env_m  # ... the robot's own spheres are not
     prob = build_problem(models.fine, models.coarse, ProblemSpec("right", False, True, False))
     scalars = dict.fromkeys(SCALAR_PARAMS, 0.0) | {"w_env": 1.0, "d_act_env_m": act_env_m}
