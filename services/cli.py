@@ -22,6 +22,8 @@ TOOLS = {
     "demo": ("bunny_services.tools.demo", "the whole pipeline in simulation, recorded, with a summary"),
     "eval": ("bunny_services.tools.eval.evaluate",
              "the simulated task suite: success, time, ΔQpos, safety; ours vs baseline"),
+    "group": ("bunny_services.tools.group",
+              "several services in one process, on one Zenoh session (e.g. the control path)"),
     "up": ("bunny_services.tools.up", "run the services as supervised processes (restarted with backoff)"),
     "estop": ("bunny_services.tools.estop:estop_cli",
               "emergency stop: published (every robot-driver obeys) and confirmed"),

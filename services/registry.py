@@ -49,3 +49,7 @@ PIPELINE: tuple[str, ...] = tuple(s.name for s in SERVICES if s.pipeline)
 #: what arrived together, took twice the CPU (19 % against 8-9 % of a core) and starved the rest
 #: of a 2-core machine (the recorder missed its deadline); direct, the control path does not pass it.
 REALTIME: dict[str, int] = {s.name: s.realtime_priority for s in SERVICES if s.realtime_priority is not None}
+#: The control path: one process by default under ``bunny up`` and ``bunny demo`` on one host
+#: (``bunny group``; ``--colocate none`` runs each alone). Measured on the 2-core VM: the arm
+#: path's p50 -20 %, the control path's CPU -9 % (``benchmarks/README.md``).
+CONTROL_PATH: tuple[str, ...] = ("pose-bridge", "hand-retarget", "arm-control")

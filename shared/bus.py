@@ -241,8 +241,12 @@ def _summary(msg: Message) -> str:
 class Bus:
     """One Zenoh session with typed publishers, subscribers, request/reply and liveliness."""
 
-    def __init__(self, session: zenoh.Session, name: str, counters: Counters | None = None) -> None:
+    def __init__(self, session: zenoh.Session, name: str, counters: Counters | None = None, *,
+                 owns_session: bool = True) -> None:
         self.session = session
+        #: False: the session is shared with other services of this process (``run_group``);
+        #: closing this bus releases its own handles and leaves the session to its owner.
+        self._owns_session = owns_session
         self.name = name
         self.counters = counters or Counters()
         self._limiter = RateLimiter(period_s=1.0)
@@ -276,7 +280,8 @@ class Bus:
             except Exception:  # already gone with a failed session: nothing left to release
                 pass
         self._handles.clear()
-        self.session.close()
+        if self._owns_session:
+            self.session.close()
 
     # -- publish / subscribe
     def publisher(self, topic: Topic[M], *, qos: Qos | None = None) -> Publisher[M]:

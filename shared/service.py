@@ -37,6 +37,7 @@ from types import FrameType
 from typing import Any, ClassVar, Generic, Literal, TypeVar
 
 import yaml
+import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bunny import exitreport, keys
@@ -182,10 +183,14 @@ class Service(Generic[C]):
 class _Lifecycle:
     """Owns one service instance from bus open to bus close."""
 
-    def __init__(self, cls: type[Service[Any]], config: ServiceConfig, stop: threading.Event) -> None:
+    def __init__(self, cls: type[Service[Any]], config: ServiceConfig, stop: threading.Event,
+                 session: zenoh.Session | None = None) -> None:
         self.cls = cls
         self.config = config
         self.stop = stop
+        #: A session shared with the other services of this process (:func:`run_group`), or None:
+        #: the service opens its own.
+        self._session = session
         self.started = threading.Event()
         self.service: Service[Any] | None = None
         #: The exception that ended the service, if one did.
@@ -229,19 +234,9 @@ class _Lifecycle:
 
     def _open_bus(self, log: logging.Logger) -> Bus | None:
         """Join the bus, retrying while a router is not up yet; None if stopped first."""
-        # Short attempts: a blocked zenoh.open cannot see the stop event, and SIGTERM must end
-        # the process within 2 s even while the router is down.
-        attempt = self.config.bus.model_copy(update={"open_timeout_s": min(0.5, self.config.bus.open_timeout_s)})
-        backoff_s = 0.2
-        while not self.stop.is_set():
-            try:
-                return Bus.open(attempt, self.cls.name)
-            except BusError as exc:
-                log.warning("bus not reachable, retrying", extra=fields(error=str(exc), retry_s=backoff_s))
-                if self.stop.wait(backoff_s):
-                    break
-                backoff_s = min(backoff_s * 2, 5.0)
-        return None
+        if self._session is not None:
+            return Bus(self._session, self.cls.name, owns_session=False)
+        return open_bus_retrying(self.config.bus, self.cls.name, self.stop, log)
 
     def _publish_stats(self, service: Service[Any], pub: Any) -> None:
         while not self.stop.wait(self.config.stats_period_s):
@@ -358,14 +353,7 @@ def main(cls: type[Service[Any]], argv: Sequence[str] | None = None,
     setup_logging(config.log_level, config.log_format)
     # before any thread starts: the bus's and the service's threads inherit it
     apply_scheduling(config.scheduling, logging.getLogger(f"bunny.{cls.name}"))
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        logging.getLogger(f"bunny.{cls.name}").info("signal %s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = _stop_on_signals(logging.getLogger(f"bunny.{cls.name}"))
     life = _Lifecycle(cls, config, stop)
     # The service runs in a worker thread so the main thread stays free to take signals
     # (a Zenoh call in progress would otherwise delay them).
@@ -377,6 +365,88 @@ def main(cls: type[Service[Any]], argv: Sequence[str] | None = None,
     if life.error is not None:
         return 1
     return life.service.exit_code if life.service is not None else 0
+
+
+def main_group(members: Sequence[tuple[type[Service[Any]], ServiceConfig]]) -> int:
+    """Run several services as one program until SIGINT/SIGTERM (:func:`run_group`); the process
+    takes its members' most urgent scheduling. Returns the exit code."""
+    if not members:
+        raise ConfigError("a group needs at least one service")
+    first = members[0][1]
+    setup_logging(first.log_level, first.log_format)
+    log = logging.getLogger("bunny.group")
+    apply_scheduling(max((c.scheduling for _, c in members), key=_urgency), log)
+    return run_group(members, _stop_on_signals(log))
+
+
+def run_group(members: Sequence[tuple[type[Service[Any]], ServiceConfig]], stop: threading.Event) -> int:
+    """Run several services as components of one process, on one Zenoh session, until ``stop``
+    (as ROS 2 composition runs nodes in one process). Messages between them take Zenoh's
+    in-process path: no socket, no transport thread; each still decodes and validates what it
+    receives, and keeps its own liveliness token, stats, counters and threads. A member that ends,
+    or fails, ends them all (a supervisor restarts the group). Their bus settings must agree (one
+    session). Returns the exit code: 1 if a member failed, else the highest a member asked for."""
+    names = [cls.name for cls, _ in members]
+    if not names or len(set(names)) != len(names):
+        raise ConfigError(f"a group runs one or more services, each once, got {names}")
+    bus_config = members[0][1].bus
+    for cls, config in members[1:]:
+        if config.bus != bus_config:
+            raise ConfigError(f"a group shares one bus session: {cls.name}'s bus settings differ from "
+                              f"{members[0][0].name}'s ({config.bus.model_dump()} != {bus_config.model_dump()})")
+    group_bus = open_bus_retrying(bus_config, "+".join(names), stop, logging.getLogger("bunny.group"))
+    if group_bus is None:
+        return 0
+    lives = [_Lifecycle(cls, config, stop, group_bus.session) for cls, config in members]
+    workers = [threading.Thread(target=_guarded, args=(life,), name=life.cls.name) for life in lives]
+    try:
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            while worker.is_alive():
+                worker.join(0.1)
+    finally:
+        group_bus.close()  # after every member has closed its own handles
+    failed = [(life.cls.name, life.error) for life in lives if life.error is not None]
+    exitreport.write(all(life.started.is_set() for life in lives),
+                     f"{failed[0][0]}: {exitreport.one_line(failed[0][1])}" if failed else None)
+    if failed:
+        return 1
+    return max((life.service.exit_code for life in lives if life.service is not None), default=0)
+
+
+def _urgency(s: Scheduling) -> tuple[int, int]:
+    """Real-time before normal, then the higher priority (or the lower niceness)."""
+    return (1, s.priority) if s.policy != "normal" else (0, -s.nice)
+
+
+def _stop_on_signals(log: logging.Logger) -> threading.Event:
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def open_bus_retrying(config: BusConfig, name: str, stop: threading.Event, log: logging.Logger) -> Bus | None:
+    """Join the bus, retrying while a router is not up yet; None if ``stop`` was set first."""
+    # Short attempts: a blocked zenoh.open cannot see the stop event, and SIGTERM must end
+    # the process within 2 s even while the router is down.
+    attempt = config.model_copy(update={"open_timeout_s": min(0.5, config.open_timeout_s)})
+    backoff_s = 0.2
+    while not stop.is_set():
+        try:
+            return Bus.open(attempt, name)
+        except BusError as exc:
+            log.warning("bus not reachable, retrying", extra=fields(error=str(exc), retry_s=backoff_s))
+            if stop.wait(backoff_s):
+                break
+            backoff_s = min(backoff_s * 2, 5.0)
+    return None
 
 
 def _guarded(life: _Lifecycle) -> None:

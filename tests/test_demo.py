@@ -34,7 +34,9 @@ def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_p
     assert all(code in (0, -15) for code in s["exit_codes"].values())
     # the default is normal scheduling (--realtime is a choice for machines with spare cores)
     assert not any(p.startswith("rr") for threads in s["scheduling"].values() for p in threads)
-    assert sum(s["scheduling"]["arm-control"].values()) > 3
+    # the control path is one process by default (`bunny group`), each service with its threads
+    assert s["colocate"] == ["pose-bridge", "hand-retarget", "arm-control"]
+    assert sum(s["scheduling"]["arm-control+hand-retarget+pose-bridge"].values()) > 3
     with open(s["recording"]["path"], "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
@@ -52,7 +54,8 @@ def test_a_service_that_fails_at_start_stops_the_demo_within_seconds_naming_it_a
     took_s = time.monotonic() - t0
     assert out.returncode == 1
     failed = next(line for line in out.stdout.splitlines() if line.startswith("pipeline"))
-    assert "FAILED: pose-bridge fails at start: FileNotFoundError:" in failed and "replay.jsonl" in failed, failed
+    # the control path is one process (a group): its report names the member that failed
+    assert "+pose-bridge fails at start: pose-bridge: FileNotFoundError:" in failed and "replay.jsonl" in failed, failed
     assert took_s < 45, took_s  # not the 90 s start-up wait (7-9 s measured)
     assert "AttributeError" not in out.stderr  # a half-started service closes cleanly
     assert not list(tmp_path.iterdir())  # no episode was started

@@ -18,7 +18,7 @@ from bunny.bus import Bus, BusConfig
 from bunny.logs import Flapping, Flaps
 from bunny.loop import RateLoop
 from bunny.messages import ServiceStats
-from bunny.service import ConfigError, Service, ServiceConfig, ServiceThread, load_config
+from bunny.service import ConfigError, Service, ServiceConfig, ServiceThread, load_config, run_group
 from bunny_services import cli
 from bunny_services.monitor.config import MonitorConfig
 from bunny_services.monitor.health import HealthTable, render_table
@@ -323,3 +323,54 @@ def test_an_error_that_introduces_its_remedy_keeps_it_in_the_one_line() -> None:
     assert exitreport.one_line(exc) == ("ImportError: The 'mujoco' package is installed, but its core bindings are "
                                         "missing. Repair it with: pip install --force-reinstall --no-deps mujoco "
                                         "mujoco-core mujoco-studio")
+
+
+# ----------------------------------------------------------------------------- a group of services
+class _Sender(Service[ServiceConfig]):
+    """Publishes a probe message every 20 ms until stopped."""
+
+    name = "group-sender"
+    config_model = ServiceConfig
+    session: object = None
+
+    def start(self) -> None:
+        type(self).session = self.bus.session
+
+    def run(self, stop: threading.Event) -> None:
+        pub = self.bus.publisher(keys.STATS(service="group-probe", instance="t"))
+        while not stop.wait(0.02):
+            pub.put(ServiceStats(service="group-probe", instance="t", stamp_ns=time.time_ns(), uptime_s=0.0,
+                                 state="running"))
+
+
+class _Receiver(Service[ServiceConfig]):
+    """Ends (and so ends its group) with exit code 3 once it has received a probe."""
+
+    name = "group-receiver"
+    config_model = ServiceConfig
+    session: object = None
+
+    def start(self) -> None:
+        type(self).session = self.bus.session
+        self.got = threading.Event()
+        self.bus.subscribe(keys.STATS(service="group-probe", instance="t"), lambda r: self.got.set())
+
+    def run(self, stop: threading.Event) -> None:
+        if self.got.wait(10):
+            self.exit_code = 3
+
+
+def test_a_group_shares_one_session_delivers_between_its_members_and_ends_when_one_ends(
+        router: InProcessRouter) -> None:
+    config = ServiceConfig(bus=router.client_config(), instance="t")
+    assert run_group([(_Sender, config), (_Receiver, config)], threading.Event()) == 3  # got a probe; ended all
+    assert _Receiver.session is _Sender.session is not None  # one Zenoh session for both
+
+
+def test_a_group_refuses_members_on_different_buses_and_a_service_twice(router: InProcessRouter) -> None:
+    config = ServiceConfig(bus=router.client_config(), instance="t")
+    other = ServiceConfig(bus=router.client_config().model_copy(update={"mode": "peer"}), instance="t")
+    with pytest.raises(ConfigError, match="bus settings differ"):
+        run_group([(_Sender, config), (_Receiver, other)], threading.Event())
+    with pytest.raises(ConfigError, match="each once"):
+        run_group([(_Sender, config), (_Sender, config)], threading.Event())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import signal
 import subprocess
@@ -15,7 +16,7 @@ import pytest
 from bunny import keys
 from bunny.bus import Bus, BusConfig
 from bunny.exitreport import ExitReport
-from bunny_services.tools.testing import InProcessRouter, free_tcp_port, wait_for
+from bunny_services.tools.testing import InProcessRouter, ServiceProcess, free_tcp_port, wait_for
 from bunny_services.tools.up import ProcessSpec, RestartPolicy, Supervisor, default_topology, stack
 from bunny_services.tools.up import cli as up_cli
 
@@ -178,3 +179,54 @@ def test_a_process_spec_can_supervise_any_program() -> None:
     sup.start()
     assert sup.pids()["sleeper"] is not None
     assert sup.stop() == {"sleeper": -signal.SIGTERM}
+
+
+# ----------------------------------------------------------------------------- bunny group
+def test_colocated_services_become_one_group_process_where_the_first_would_start() -> None:
+    specs = stack("tcp/127.0.0.1:1", ["router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge",
+                                      "recorder"], router=True, sets={"arm-control": ["solver.codegen=false"]},
+                  colocate=["pose-bridge", "hand-retarget", "arm-control"])
+    assert [s.name for s in specs] == ["router", "robot-driver", "arm-control+hand-retarget+pose-bridge", "recorder"]
+    group = specs[2].command
+    assert group[3:5] == ("group", "arm-control,hand-retarget,pose-bridge")
+    per_member = [group[i + 1] for i, a in enumerate(group) if a == "--set-for"]
+    for name in ("arm-control", "hand-retarget", "pose-bridge"):  # each member is a direct peer, as alone
+        assert f"{name}:bus.mode=peer" in per_member
+    assert "arm-control:solver.codegen=false" in per_member and "pose-bridge:solver.codegen=false" not in per_member
+    with pytest.raises(ValueError, match="router"):
+        stack("tcp/127.0.0.1:1", ["router", "robot-driver"], router=True, sets={}, colocate=["router", "robot-driver"])
+
+
+def test_a_group_runs_its_services_in_one_process_that_each_see_the_others_on_its_one_session(
+        router: InProcessRouter) -> None:
+    outside = router.client("outside")
+    alive: set[str] = set()
+    outside.watch_alive(keys.ALL_ALIVE,
+                        lambda k, up: alive.add(k.split("/")[2]) if up else alive.discard(k.split("/")[2]))
+    args = ["group", "hand-retarget,monitor", "--connect", router.endpoint,
+            "--set-for", "monitor:output=jsonl", "--set-for", "monitor:print_period_s=0.1"]
+    with ServiceProcess(args) as proc:
+        # the monitor learns of hand-retarget's token and stats through the shared session itself
+        line = proc.read_stdout_until(lambda ln: '"hand-retarget"' in ln and '"uptime_s"' in ln, timeout_s=20)
+        services = {r["service"]: r for r in json.loads(line)["services"]}
+        assert services["hand-retarget"]["alive"] and services["monitor"]["alive"]
+        wait_for(lambda: {"hand-retarget", "monitor"} <= alive, 10)  # and the router sees both members
+        code, seconds = proc.terminate()
+    assert code == 0 and seconds < 2.0
+    wait_for(lambda: not {"hand-retarget", "monitor"} & alive, 10)
+
+
+def test_a_member_that_ends_ends_the_group_with_its_exit_code() -> None:
+    args = ["group", "monitor,hand-retarget", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--mode", "peer",
+            "--set-for", "monitor:duration_s=0.5", "--set-for", "monitor:expect=[arm-control]"]
+    with ServiceProcess(args) as proc:
+        assert proc.proc.wait(30) == 1  # the monitor's verdict: arm-control is missing
+        assert "arm-control" in proc.stderr_tail()
+
+
+def test_members_of_a_group_must_agree_on_the_bus_they_share() -> None:
+    args = ["group", "monitor,hand-retarget", "--connect", "tcp/127.0.0.1:9",
+            "--set-for", "hand-retarget:bus.mode=peer"]
+    with ServiceProcess(args) as proc:
+        assert proc.proc.wait(20) == 2
+        assert "bus settings differ" in proc.stderr_tail()

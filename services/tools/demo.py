@@ -21,6 +21,7 @@ import tempfile
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +43,7 @@ from bunny.messages import (
 from bunny.sched import process_scheduling
 from bunny.stat_names import ArmControlGauge as ArmGauge
 from bunny.stat_names import BusCounter, HandRetargetGauge, HapticsGauge, per_key, per_side
-from bunny_services.registry import PIPELINE
+from bunny_services.registry import CONTROL_PATH, PIPELINE
 from bunny_services.tools.testing import free_tcp_port
 from bunny_services.tools.up import (
     NICE,
@@ -50,6 +51,7 @@ from bunny_services.tools.up import (
     RestartPolicy,
     Supervisor,
     Topology,
+    colocate_arg,
     parse_sets,
     stack,
 )
@@ -158,7 +160,7 @@ def _pct(xs: list[float], q: float) -> float | None:
 
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         sets: dict[str, list[str]] | None = None, realtime: bool = False,
-        topology: Topology = "direct") -> dict[str, Any]:
+        topology: Topology = "direct", colocate: Sequence[str] = CONTROL_PATH) -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
@@ -175,7 +177,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     extra = sets or {}
     services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True,
                      sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}}, realtime=realtime,
-                     topology=topology)
+                     topology=topology, colocate=colocate)
     haptics = next(i for i, s in enumerate(services) if s.name == "haptics-driver")
     specs = [
         # the gloves' serial links exist before the driver opens them
@@ -187,7 +189,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         + ("" if boards else " (no emulated glove: needs a checkout's firmware/ and the AVR toolchain)"))
     sup = Supervisor(specs, RestartPolicy(initial_s=0.5, max_s=2.0))
     trace = Trace()
-    summary: dict[str, Any] = {"router": endpoint, "topology": topology, "script": script,
+    summary: dict[str, Any] = {"router": endpoint, "topology": topology, "colocate": list(colocate), "script": script,
                                "emulated_glove": bool(boards)}
     t_start = time.monotonic()
     sup.start()
@@ -320,7 +322,6 @@ def _ok(s: dict[str, Any]) -> bool:
 #: poses applied on both sides, and CPU in % of one core.
 LATENCY_TARGETS_MS = {False: (3.0, 10.0), True: (2.0, 5.0)}
 APPLIED_TARGET_PCT = 99.5
-CONTROL_PATH = ("pose-bridge", "hand-retarget", "arm-control")
 CPU_TARGETS_PCT = {"control path": 40.0, "all": 100.0}
 
 
@@ -339,7 +340,9 @@ def targets(s: dict[str, Any], *, realtime: bool) -> dict[str, dict[str, Any]]:
         check(f"{path} p99 ms", lat["p99"], p99_max)
         check(f"{path} poses applied %", s["poses_applied"][path]["applied_pct"], APPLIED_TARGET_PCT, at_least=True)
     cpu = s["cpu_percent"]
-    check("control path cpu %", sum(cpu.get(n, 0.0) for n in CONTROL_PATH), CPU_TARGETS_PCT["control path"])
+    # a process of several services (``a+b``) counts for the control path if one of them is on it
+    control = sum(pct for name, pct in cpu.items() if set(name.split("+")) & set(CONTROL_PATH))
+    check("control path cpu %", control, CPU_TARGETS_PCT["control path"])
     check("all cpu %", sum(cpu.values()), CPU_TARGETS_PCT["all"])
     return out
 
@@ -403,9 +406,12 @@ def cli(argv: list[str] | None = None) -> int:
                         help="the control path at real-time priority, as `bunny up --realtime` (needs spare cores)")
     parser.add_argument("--topology", choices=["direct", "routed"], default="direct",
                         help="direct (default): the services send to one another; routed: through the router")
+    parser.add_argument("--colocate", default=",".join(CONTROL_PATH), metavar="SERVICES",
+                        help="comma-separated services that run as one process (`bunny group`; "
+                             f"default {','.join(CONTROL_PATH)}; none: each alone)")
     args = parser.parse_args(argv)
     summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for),
-                  realtime=args.realtime, topology=args.topology)
+                  realtime=args.realtime, topology=args.topology, colocate=colocate_arg(args.colocate))
     if args.json:
         print(json.dumps(summary, default=str))
     else:

@@ -28,7 +28,7 @@ from typing import Literal
 
 from bunny import exitreport
 from bunny.logs import fields, setup_logging
-from bunny_services.registry import PIPELINE, REALTIME
+from bunny_services.registry import CONTROL_PATH, PIPELINE, REALTIME
 
 log = logging.getLogger("bunny.up")
 
@@ -241,27 +241,52 @@ def _exit_text(code: int) -> str:
 
 
 def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, list[str]],
-          realtime: bool = False, topology: Topology | None = None) -> list[ProcessSpec]:
+          realtime: bool = False, topology: Topology | None = None,
+          colocate: Sequence[str] = ()) -> list[ProcessSpec]:
     """The processes of ``names`` (in PIPELINE order), all joined to ``endpoint``; ``realtime``:
     the control path at its ``REALTIME`` priority; ``topology`` (default: ``default_topology``):
-    how the services of ``PIPELINE`` exchange data (helpers such as the monitor stay clients).
-    A setting in ``sets`` still wins."""
+    how the services of ``PIPELINE`` exchange data (helpers such as the monitor stay clients);
+    ``colocate``: services that run as one process (``bunny group``, named ``a+b+c``, where
+    the first of them would start). A setting in ``sets`` still wins."""
     default = default_topology(endpoint)
     topology = topology or default
     if topology == "direct" and default != "direct":
         raise ValueError(f"the direct topology needs a plain-TCP router on the loopback, not {endpoint}")
+    unknown = [n for n in colocate if n not in PIPELINE or n == "router"]
+    if unknown:
+        raise ValueError(f"only pipeline services other than the router can share a process, not {unknown}")
     peer = ["bus.mode=peer", f'bus.listen=["{_peer_listen(endpoint)}"]'] if topology == "direct" else []
-    specs = []
-    for name in [n for n in PIPELINE if n in names] + [n for n in names if n not in PIPELINE]:
-        rt = ["scheduling.policy=rr", f"scheduling.priority={REALTIME[name]}"] if realtime and name in REALTIME else []
+    ordered = [n for n in PIPELINE if n in names] + [n for n in names if n not in PIPELINE]
+    group = [n for n in ordered if n in colocate]
+
+    def settings(name: str) -> list[str]:
         own = peer if name in PIPELINE and name != "router" else []
-        extra = [a for kv in [*own, *rt, *sets.get(name, [])] for a in ("--set", kv)]
+        rt = ["scheduling.policy=rr", f"scheduling.priority={REALTIME[name]}"] if realtime and name in REALTIME else []
+        return [*own, *rt, *sets.get(name, [])]
+
+    specs = []
+    for name in ordered:
         if name == "router":
             if router:
-                specs.append(ProcessSpec.bunny("router", "--listen", endpoint, *extra))
+                specs.append(ProcessSpec.bunny("router", "--listen", endpoint, *_flags("--set", settings(name))))
+        elif len(group) > 1 and name in group:
+            if name == group[0]:
+                per_member = [f"{n}:{kv}" for n in group for kv in settings(n)]
+                command = ProcessSpec.bunny("group", ",".join(group), "--connect", endpoint,
+                                            *_flags("--set-for", per_member)).command
+                specs.append(ProcessSpec("+".join(group), command))
         else:
-            specs.append(ProcessSpec.bunny(name, "--connect", endpoint, *extra))
+            specs.append(ProcessSpec.bunny(name, "--connect", endpoint, *_flags("--set", settings(name))))
     return specs
+
+
+def _flags(flag: str, values: Sequence[str]) -> list[str]:
+    return [a for v in values for a in (flag, v)]
+
+
+def colocate_arg(text: str) -> list[str]:
+    """``--colocate``: comma-separated services, or ``none``."""
+    return [] if text.strip() == "none" else [n for n in text.split(",") if n]
 
 
 def parse_sets(items: Sequence[str]) -> dict[str, list[str]]:
@@ -291,13 +316,17 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--topology", choices=["direct", "routed"],
                         help="direct: the services send to one another (peers); routed: through the router "
                              "(default: direct with a router on the loopback, else routed)")
+    parser.add_argument("--colocate", default=",".join(CONTROL_PATH), metavar="SERVICES",
+                        help="comma-separated services that run as one process on one Zenoh session "
+                             f"(`bunny group`; default {','.join(CONTROL_PATH)}; none: each alone)")
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
     args = parser.parse_args(argv)
     names = args.only.split(",") if args.only else list(PIPELINE)
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
     try:
         specs = stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for),
-                      realtime=args.realtime, topology=args.topology)
+                      realtime=args.realtime, topology=args.topology,
+                      colocate=colocate_arg(args.colocate))
     except ValueError as exc:
         raise SystemExit(f"bunny up: {exc}") from None
     setup_logging("info", args.log_format)
