@@ -204,14 +204,22 @@ def _winding_number(V: np.ndarray, F: np.ndarray, x: np.ndarray, chunk: int = 64
 def collision_pieces(urdf: Path) -> dict[str, list[_Piece]]:
     """Every link's collision pieces, in the link's frame (Pinocchio's URDF and mesh loaders;
     relative mesh paths resolve against the URDF's folder)."""
+    return _pieces(Path(urdf), *_load(Path(urdf)))
+
+
+def _load(urdf: Path) -> tuple[Any, Any]:
+    """(Pinocchio model, collision GeometryModel) of ``urdf``."""
     import pinocchio as pin
 
-    urdf = Path(urdf)
     try:
         model = pin.buildModelFromUrdf(str(urdf))
         geoms = pin.buildGeomFromUrdf(model, str(urdf), pin.GeometryType.COLLISION, package_dirs=[str(urdf.parent)])
     except (ValueError, RuntimeError) as exc:
         raise SphereFitError(f"{urdf}: cannot load the URDF or its collision meshes: {exc}") from exc
+    return model, geoms
+
+
+def _pieces(urdf: Path, model: Any, geoms: Any) -> dict[str, list[_Piece]]:
     out: dict[str, list[_Piece]] = {}
     for g in geoms.geometryObjects:
         frame = model.frames[g.parentFrame]
@@ -333,10 +341,14 @@ def measure(spheres: list[Sphere], pieces: dict[str, list[_Piece]],
 
 
 def fit_urdf(urdf: Path, settings: FitSettings = FitSettings()) -> tuple[list[Sphere], list[LinkFit]]:
+    return _fit(collision_pieces(urdf), settings)
+
+
+def _fit(pieces: dict[str, list[_Piece]], settings: FitSettings) -> tuple[list[Sphere], list[LinkFit]]:
     spheres: list[Sphere] = []
     fits = []
-    for link, pieces in collision_pieces(urdf).items():
-        s, fit = fit_link(link, pieces, settings)
+    for link, link_pieces in pieces.items():
+        s, fit = fit_link(link, link_pieces, settings)
         spheres += s
         fits.append(fit)
     return spheres, fits
@@ -345,16 +357,12 @@ def fit_urdf(urdf: Path, settings: FitSettings = FitSettings()) -> tuple[list[Sp
 # --------------------------------------------------------------------------- the cache
 def content_key(urdf: Path, settings: FitSettings) -> str:
     """Hash of the URDF, every mesh its collision geometry loads, the settings and the version."""
-    import pinocchio as pin
+    return _key(Path(urdf), _load(Path(urdf))[1], settings)
 
-    urdf = Path(urdf)
+
+def _key(urdf: Path, geoms: Any, settings: FitSettings) -> str:
     h = hashlib.sha256()
     h.update(urdf.read_bytes())
-    try:
-        model = pin.buildModelFromUrdf(str(urdf))
-        geoms = pin.buildGeomFromUrdf(model, str(urdf), pin.GeometryType.COLLISION, package_dirs=[str(urdf.parent)])
-    except (ValueError, RuntimeError) as exc:
-        raise SphereFitError(f"{urdf}: cannot load the URDF or its collision meshes: {exc}") from exc
     for path in sorted({g.meshPath for g in geoms.geometryObjects if g.meshPath and os.path.isfile(g.meshPath)}):
         h.update(Path(path).read_bytes())
     h.update(json.dumps([GENERATOR_VERSION, asdict(settings)], sort_keys=True).encode())
@@ -363,16 +371,19 @@ def content_key(urdf: Path, settings: FitSettings) -> str:
 
 def fit_urdf_cached(urdf: Path, settings: FitSettings = FitSettings(),
                     cache_dir: Path | None = None) -> tuple[list[Sphere], list[LinkFit], bool]:
-    """:func:`fit_urdf`, kept under the content hash; the last value says whether it was cached."""
+    """:func:`fit_urdf`, kept under the content hash; the last value says whether it was cached.
+    The URDF and its meshes are loaded once, for the key and (on a miss) the fit."""
     from bunny.compiled import default_cache_dir
 
+    urdf = Path(urdf)
+    model, geoms = _load(urdf)
     folder = Path(cache_dir) if cache_dir is not None else default_cache_dir("spheres")
-    path = folder / f"{content_key(urdf, settings)}.yaml"
+    path = folder / f"{_key(urdf, geoms, settings)}.yaml"
     if path.is_file():
         data = yaml.safe_load(path.read_text())
         return ([Sphere(s["link"], (s["center_m"][0], s["center_m"][1], s["center_m"][2]), s["radius_m"])
                  for s in data["spheres"]], [LinkFit(**f) for f in data["links"]], True)
-    spheres, fits = fit_urdf(urdf, settings)
+    spheres, fits = _fit(_pieces(urdf, model, geoms), settings)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text(yaml.safe_dump({"spheres": [{"link": s.link, "center_m": list(s.center_m), "radius_m": s.radius_m}
