@@ -432,9 +432,10 @@ def test_a_build_dies_with_the_process_that_started_it(tmp_path) -> None:  # typ
 
     def build_processes() -> list[str]:
         out = []
-        for p in psutil.process_iter(["name"]):
+        for p in psutil.process_iter(["name", "status"]):
             try:
-                if os.getsid(p.pid) == session:
+                # A zombie has stopped; it waits only for a reaper (in a container, PID 1 may never reap).
+                if os.getsid(p.pid) == session and p.info["status"] != psutil.STATUS_ZOMBIE:
                     out.append(p.info["name"])
             except (ProcessLookupError, PermissionError):
                 pass
