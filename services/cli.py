@@ -32,6 +32,7 @@ TOOLS = {
     "schemas": ("bunny_services.tools.schemas",
                 "regenerate schemas/ and the secure router's access control from the topic table, or --check"),
     "models": ("bunny.robots.export", "export the generated robot models (MJCF, URDF), or list them"),
+    "robots": ("bunny.robots.robotcheck", "the robot files: list them, or check one against its URDFs"),
     "record": ("bunny_services.tools.episodes.cli:record_cli",
                "start/stop/discard/mark episodes, with a live status line"),
     "recover": ("bunny_services.tools.episodes.cli:recover_cli",

@@ -62,9 +62,23 @@ are never matched by `bunny/**`, so data subscribers such as the recorder never 
 """
 
 
+ROBOT_FILE_NOTE = """
+
+## The robot file
+
+`robot-file.json` is the JSON Schema of a robot file (YAML; `shared/robots/robotfile.py`): the arm
+and hand URDFs it names, mount, placement, joints in wire order, home, limits, mimic joints,
+fingertips, touch sensors, retargeting vectors, sim gains. `bunny robots check FILE` validates one
+against its URDFs too.
+"""
+
+
 def render() -> dict[str, str]:
     """File name -> content of everything in schemas/ except the .proto files."""
     files = {f"{cls.SCHEMA}.json": json.dumps(json_schema(cls), indent=2, sort_keys=True) + "\n"
              for cls in MESSAGE_TYPES}
-    files["README.md"] = README_HEAD + key_table_markdown() + "\n"
+    from bunny.robots.robotfile import json_schema as robot_file_schema
+
+    files["robot-file.json"] = json.dumps(robot_file_schema(), indent=2, sort_keys=True) + "\n"
+    files["README.md"] = README_HEAD + key_table_markdown() + ROBOT_FILE_NOTE
     return files

@@ -107,6 +107,10 @@ OBJECTS: tuple[ObjectSpec, ...] = (
     ObjectSpec("carton", (0.85, -0.1), 0.06),
 )
 TABLE_TOP_Z_M = 0.0
+#: Where the task suite places, grasps and carries objects (x 0.48-0.65 m, |y| <= 0.28 m, up to
+#: ~25 cm above the table top), with a margin: (x, y, z) ranges in world metres.
+TASK_AREA_M: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = (
+    (0.40, 0.75), (-0.35, 0.35), (TABLE_TOP_Z_M + 0.05, TABLE_TOP_Z_M + 0.30))
 BIN_HALF_M = 0.08  # inner half width of the bin
 BIN_WALL_M = 0.05  # wall height
 BIN_FLOOR_M = 0.01  # floor thickness

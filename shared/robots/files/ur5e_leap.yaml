@@ -1,0 +1,56 @@
+# Two Universal Robots UR5e arms with LEAP hands: the commonest low-cost dexterous setup.
+# The UR5e's URDF is the user's (Universal Robots' terms allow simulation use but not every
+# redistribution): set BUNNY_UR5E_DIR to the folder holding ur5e.urdf and its meshes (dex-urdf's
+# robots/arm/ur5e, or UR's own description converted to URDF). The LEAP hands ship with the
+# package (MIT): leap_hand/.
+format: 1
+name: ur5e-leap
+description: Universal Robots UR5e + LEAP hand, bimanual
+arm:
+  urdf: ${BUNNY_UR5E_DIR}/ur5e.urdf
+  base_link: base_link
+  flange_link: ee_link
+  joints: [shoulder_pan_joint, shoulder_lift_joint, elbow_joint, wrist_1_joint, wrist_2_joint, wrist_3_joint]
+  home_rad: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+  sim:  # estimates: a stiff position servo, as the xArm7's
+    kp_nm_per_rad: [2000.0, 2000.0, 1500.0, 800.0, 800.0, 400.0]
+    damping_nms_per_rad: [80.0, 80.0, 60.0, 30.0, 30.0, 15.0]
+hands:
+  right:
+    urdf: leap_hand/leap_hand_right.urdf
+    base_link: base
+    joints: ["0", "1", "2", "3", "4", "5", "6", "7", "8", "9", "10", "11", "12", "13", "14", "15"]
+    fingertips: [thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head]
+    # No touch sensors: in simulation the fingertips sense contact.
+    # The base frame is the operator's: x out of the palm, z towards the fingers, y towards the thumb
+    # (the left hand mirrored, as the left operator frame is).
+    operator_frame_rpy_rad: [0.0, 0.0, 0.0]
+    vectors:  # wrist -> fingertips (MANO-21 tips 4 8 12 16; the LEAP hand has no little finger)
+      - {human_origin: 0, human_task: 4, robot_origin: base, robot_task: thumb_tip_head}
+      - {human_origin: 0, human_task: 8, robot_origin: base, robot_task: index_tip_head}
+      - {human_origin: 0, human_task: 12, robot_origin: base, robot_task: middle_tip_head}
+      - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip_head}
+    scale: 1.3
+    sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.1}
+  left:
+    urdf: leap_hand/leap_hand_left.urdf
+    base_link: base
+    joints: ["0", "1", "2", "3", "4", "5", "6", "7", "8", "9", "10", "11", "12", "13", "14", "15"]
+    fingertips: [thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head]
+    # No touch sensors: in simulation the fingertips sense contact.
+    # The base frame is the operator's: x out of the palm, z towards the fingers, y towards the thumb
+    # (the left hand mirrored, as the left operator frame is).
+    operator_frame_rpy_rad: [0.0, 0.0, 0.0]
+    vectors:  # wrist -> fingertips (MANO-21 tips 4 8 12 16; the LEAP hand has no little finger)
+      - {human_origin: 0, human_task: 4, robot_origin: base, robot_task: thumb_tip_head}
+      - {human_origin: 0, human_task: 8, robot_origin: base, robot_task: index_tip_head}
+      - {human_origin: 0, human_task: 12, robot_origin: base, robot_task: middle_tip_head}
+      - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip_head}
+    scale: 1.3
+    sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.1}
+mount:  # the hand's z (towards the fingers) along ee_link's x (out of the tool flange)
+  right: {rpy_rad: [0.0, 1.5707963267948966, 0.0]}
+  left: {rpy_rad: [0.0, 1.5707963267948966, 0.0]}
+placement:
+  right: {xyz_m: [0.0, -0.4, 0.0]}
+  left: {xyz_m: [0.0, 0.4, 0.0]}
