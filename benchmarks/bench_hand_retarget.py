@@ -3,6 +3,7 @@
     python benchmarks/bench_hand_retarget.py                 # table (markdown) on stdout
     python benchmarks/bench_hand_retarget.py --json          # one JSON object
     python benchmarks/bench_hand_retarget.py --no-dex        # without dex-retargeting
+    python benchmarks/bench_hand_retarget.py --robots xarm7-ability,ur5e-leap   # per robot file and hand
 
 Everything runs in this one process, pinned to one core (``--cpu``), on the same model (the
 bunny.robots Ability hand; dex-retargeting reads the same model exported as URDF with its
@@ -187,6 +188,40 @@ def print_table(rows: dict[str, dict[str, Any]]) -> None:
 
 
 # --------------------------------------------------------------------------- main
+def robots_table(names: list[str], frames: int, as_json: bool) -> int:
+    """The service's solve ((d): reduced, exact law where the robot file names one) per robot file and
+    hand, on the scripted operator and on the real motion (the left hand gets its mirror image: in a
+    hand's operator frame, x out of the palm and z to the middle tip, a left thumb lies at -y)."""
+    from bunny.robots.robotfile import load_robot
+    from bunny_services.hand_retarget.config import hand_spec_from_robot
+
+    real_kp = np.load(REAL_MOTION)
+    out: list[dict[str, Any]] = []
+    for name in names:
+        robot = load_robot(name)
+        for side in ("left", "right"):
+            spec, urdf = hand_spec_from_robot(robot, side)
+            judge = VectorRetargeter(spec, urdf)
+            real = real_kp if side == "right" else real_kp * np.array([1.0, -1.0, 1.0])
+            for label, kp in (("scripted", scripted_operator(side, frames)), ("real", real)):
+                targets = np.array([judge.target_vectors(k) for k in kp])
+                solve = ours(spec, urdf, "reduced", "exact", SolverSpec())
+                row = run_rows(solve, targets, judge)
+                out.append({"robot": name, "side": side, "input": label, "joints": len(spec.active_joints),
+                            "vectors": len(spec.vectors), "p50_ms": row["p50_ms"], "p99_ms": row["p99_ms"],
+                            "error_mm": row["error_real_hand_mm"],
+                            "failures": solve.stats["failures"]})  # type: ignore[attr-defined]
+    if as_json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print("| robot | hand | input | actuated joints | vectors | p50 ms | p99 ms | vector error mm | failures |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in out:
+        print(f"| {r['robot']} | {r['side']} | {r['input']} | {r['joints']} | {r['vectors']} | {r['p50_ms']:.3f} | "
+              f"{r['p99_ms']:.3f} | {r['error_mm']:.1f} | {r['failures']} |")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--side", choices=["left", "right"], default="right")
@@ -197,12 +232,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-solvers", action="store_true", help="skip the solver comparison")
     p.add_argument("--repeat", type=int, default=3, help="runs of each solver (median reported)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--robots", metavar="A,B", help="only the service's solve, per robot file (bunny robots list) "
+                   "and hand")
     args = p.parse_args(argv)
 
     cpus = sorted(os.sched_getaffinity(0))
     cpu = cpus[-1] if args.cpu is None else args.cpu
     if not args.no_pin:
         os.sched_setaffinity(0, {cpu})
+    if args.robots:
+        return robots_table(args.robots.split(","), args.frames, args.json)
 
     spec, base = load_hand_spec(f"{args.side}_ability.yaml")
     urdf = spec.model_urdf(base)

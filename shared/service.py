@@ -57,6 +57,10 @@ def default_instance() -> str:
     return _KEY_CHUNK.sub("-", socket.gethostname()) or "local"
 
 
+#: The robot every service runs unless told otherwise (a shipped robot file, bunny.robots.robotfile).
+DEFAULT_ROBOT = "xarm7-ability"
+
+
 class ServiceConfig(BaseModel):
     """Settings every service has. Services subclass this and add their own."""
 
@@ -69,6 +73,8 @@ class ServiceConfig(BaseModel):
     stats_period_s: float = Field(default=1.0, gt=0)
     scheduling: Scheduling = Field(default_factory=Scheduling, description="CPU scheduling of the process "
                                    "(real-time for the control path; applied by the program, not in tests)")
+    robot: str = Field(default=DEFAULT_ROBOT, min_length=1, description="The robot: a shipped robot's name "
+                       "(bunny robots list) or a robot file")
 
 
 C = TypeVar("C", bound=ServiceConfig)
@@ -150,6 +156,9 @@ class Service(Generic[C]):
 
     name: ClassVar[str]
     config_model: ClassVar[type[ServiceConfig]]
+    #: Whether the service builds what it knows of the robot from the robot file (``robot``); one
+    #: that does not yet runs the default robot only, and refuses another.
+    reads_robot_file: ClassVar[bool] = False
 
     def __init__(self, config: C, bus: Bus) -> None:
         self.config = config
@@ -318,6 +327,8 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--log-format", choices=["text", "json"])
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    parser.add_argument("--robot", metavar="NAME_OR_FILE", help=f"the robot (default {DEFAULT_ROBOT}; "
+                        "bunny robots list)")
 
 
 def config_from_args(model: type[C], args: argparse.Namespace) -> C:
@@ -332,7 +343,17 @@ def config_from_args(model: type[C], args: argparse.Namespace) -> C:
         overrides.append(f"log_level={args.log_level}")
     if args.log_format:
         overrides.append(f"log_format={args.log_format}")
+    if args.robot:
+        overrides.append(f"robot={args.robot}")
     return load_config(model, file=args.config, overrides=overrides)
+
+
+def check_robot(cls: type[Service[Any]], config: ServiceConfig) -> None:
+    """Refuse, before anything starts, a robot a service cannot run: another robot than the default
+    for a service that does not read robot files yet."""
+    if config.robot != DEFAULT_ROBOT and not cls.reads_robot_file:
+        raise ConfigError(f"{cls.name} runs the {DEFAULT_ROBOT} robot only (it does not read robot files "
+                          f"yet), not robot={config.robot}")
 
 
 def main(cls: type[Service[Any]], argv: Sequence[str] | None = None,
@@ -343,6 +364,7 @@ def main(cls: type[Service[Any]], argv: Sequence[str] | None = None,
     args = parser.parse_args(argv)
     try:
         config = config_from_args(cls.config_model, args)
+        check_robot(cls, config)
     except ConfigError as exc:
         print(f"bunny {cls.name}: {exc}", file=sys.stderr)
         exitreport.write(False, "ConfigError: " + " ".join(str(exc).split()))
@@ -389,6 +411,8 @@ def run_group(members: Sequence[tuple[type[Service[Any]], ServiceConfig]], stop:
     names = [cls.name for cls, _ in members]
     if not names or len(set(names)) != len(names):
         raise ConfigError(f"a group runs one or more services, each once, got {names}")
+    for cls, config in members:
+        check_robot(cls, config)
     bus_config = members[0][1].bus
     for cls, config in members[1:]:
         if config.bus != bus_config:

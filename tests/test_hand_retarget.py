@@ -378,6 +378,11 @@ def test_the_benchmark_runs_and_reports_every_variant(capsys: pytest.CaptureFixt
     assert len(out["rows"]) == 6 and len(out["real_motion"]) == 6 and out["constraints_over_reduced_p50"] > 0
     for row in [*out["rows"].values(), *out["real_motion"].values()]:
         assert 0 < row["p50_ms"] <= row["p99_ms"] and 0 < row["error_mm"] < 50 and row["failures"] == 0
+    assert bench.main(["--robots", "xarm7-ability", "--no-pin", "--frames", "60", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["side"], r["input"]) for r in rows] == [("left", "scripted"), ("left", "real"), ("right", "scripted"),
+                                                       ("right", "real")]
+    assert all(0 < r["error_mm"] < 30 and r["failures"] == 0 for r in rows)  # the left gets the mirrored motion
 
 
 # ----------------------------------------------------------------------------- compiled objective
@@ -397,6 +402,46 @@ def test_the_compiled_objective_equals_the_python_one_value_and_gradient(side: s
         v_p, g_p = r.python_objective(x, noisy, x_prev)
         assert v_c == pytest.approx(v_p, rel=1e-12, abs=1e-15)
         np.testing.assert_allclose(g_c, g_p, rtol=1e-10, atol=1e-13)
+
+
+def test_a_urdf_hand_with_unaligned_axes_and_a_mimic_compiles_to_the_same_objective(tmp_path: Path) -> None:
+    """The LEAP hand (axes 0 0 -1: Pinocchio's RevoluteUnaligned) with one of its joints made a mimic of
+    another, from a robot file: the compiled objective equals the Python one, and a solve holds the
+    mimic's law and the URDF's limits."""
+    import yaml
+    from robot_files import xarm7_leap
+
+    from bunny.robots.robotfile import load_robot
+    from bunny_services.hand_retarget.config import hand_spec_from_robot
+
+    robot_file = xarm7_leap(tmp_path)
+    urdf_path = Path(load_robot(robot_file).hands["right"].urdf_path or "")
+    coupled = tmp_path / "leap_coupled.urdf"
+    coupled.write_text(urdf_path.read_text().replace('<joint name="3" type="revolute">', '<joint name="3" '
+                       'type="revolute"><mimic joint="2" multiplier="0.5" offset="0.1"/>'))
+    data = yaml.safe_load(robot_file.read_text())
+    right = data["hands"]["right"]
+    right["urdf"], right["joints"] = str(coupled), [j for j in right["joints"] if j != "3"]  # "3" is not commanded
+    robot_file.write_text(yaml.safe_dump(data))
+    spec, urdf = hand_spec_from_robot(load_robot(robot_file), "right")
+    assert "3" not in spec.active_joints and [p.joint for p in spec.passive_joints] == ["3"]
+    r = VectorRetargeter(spec, urdf)
+    assert r.compiled
+    rng = np.random.default_rng(5)
+    target = r.target_vectors(keypoints(fist(), "right"))
+    for _ in range(30):
+        x, x_prev = rng.uniform(r.x_lower, r.x_upper), rng.uniform(r.x_lower, r.x_upper)
+        noisy = target + rng.normal(0, 0.01, target.shape)
+        v_c, g_c = r.objective(x, noisy, x_prev)
+        v_p, g_p = r.python_objective(x, noisy, x_prev)
+        assert v_c == pytest.approx(v_p, rel=1e-12, abs=1e-15)
+        np.testing.assert_allclose(g_c, g_p, rtol=1e-10, atol=1e-13)
+    q_full = r.solve(target).q_full
+    assert np.all(q_full >= r.full_lower) and np.all(q_full <= r.full_upper)
+    q = dict(zip(spec.full_joints, q_full, strict=True))
+    lo = dict(zip(spec.full_joints, r.full_lower, strict=True))
+    hi = dict(zip(spec.full_joints, r.full_upper, strict=True))
+    assert q["3"] == pytest.approx(float(np.clip(0.5 * q["2"] + 0.1, lo["3"], hi["3"])), abs=1e-9)
 
 
 def test_compiled_and_python_solves_give_the_same_joints() -> None:

@@ -143,3 +143,37 @@ def test_the_program_runs_and_exits_cleanly_on_sigterm(router: InProcessRouter) 
         assert got.commands["left"], proc.stderr_tail()
         code, took_s = proc.terminate()
     assert code == 0 and took_s < 2.0
+
+
+def test_the_hands_come_from_the_robot_file_a_leap_hand_too(router: InProcessRouter, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A robot file with LEAP hands (its makers' URDFs): 16 joints in its wire order, inside the URDF's
+    limits, the fingers closing as the operator's do; the default robot gives the shipped hand files."""
+    from robot_files import xarm7_leap
+
+    from bunny.robots.robotfile import load_robot
+    from bunny_services.hand_retarget.config import hand_spec_from_robot, load_hand_spec
+
+    for side in ("left", "right"):  # the project's robot file is its hand files
+        from_file, _ = hand_spec_from_robot(load_robot("xarm7-ability"), side)
+        shipped, _ = load_hand_spec(f"{side}_ability.yaml")
+        assert from_file.model_copy(update={"name": shipped.name}) == shipped
+    robot_file = xarm7_leap(tmp_path)
+    leap = load_robot(robot_file).hands["right"]
+    bus = router.client("operator")
+    got = Collector()
+    bus.subscribe(keys.HAND_COMMAND(side="right"), got.on_command)
+    pub = bus.publisher(keys.HAND_FRAMES, qos=DATA)
+    cfg = config(router).model_copy(update={"robot": str(robot_file)})
+    with ServiceThread(HandRetarget, cfg):
+        time.sleep(0.3)
+        for seq in range(60):
+            pub.put(frame(seq, {"left": open_hand(), "right": blend(open_hand(), fist(), min(1.0, seq / 40))}))
+            time.sleep(1 / RATE_HZ)
+        wait_for(lambda: len(got.commands["right"]) >= 30 and got.commands["right"][-1].source_seq >= 55)
+    with got.lock:
+        cmds = got.commands["right"]
+    assert all(c.q_active_rad.shape == (16,) and c.q_full_rad.shape == (16,) for c in cmds)
+    q = np.array([c.q_active_rad for c in cmds])
+    assert np.all(q >= leap.lower_rad - 1e-9) and np.all(q <= leap.upper_rad + 1e-9)
+    flexion = [1, 5, 9]  # the LEAP fingers' MCP flexion joints ("1", "5", "9" in its wire order)
+    assert np.all(q[-1, flexion] > q[0, flexion] + 0.5), (q[0, flexion], q[-1, flexion])

@@ -296,3 +296,15 @@ def test_the_shipped_leap_hand_is_its_makers_with_its_licence() -> None:
     for side in ("left", "right"):
         t = parse_urdf((LEAP_DIR / f"leap_hand_{side}.urdf").read_text(), side)
         assert sum(j.movable for j in t.joints) == 16
+
+
+def test_a_service_that_does_not_read_robot_files_refuses_another_robot(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """Rather than run the xArm7 while told to run another robot, it exits 2 before anything starts."""
+    from bunny.service import main
+    from bunny_services.robot_driver.service import RobotDriver
+
+    assert not RobotDriver.reads_robot_file
+    assert main(RobotDriver, ["--robot", str(user_robot(tmp_path)), "--print-config"]) == 2
+    assert "robot-driver runs the xarm7-ability robot only (it does not read robot files yet)" in \
+        capsys.readouterr().err

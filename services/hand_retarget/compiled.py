@@ -31,10 +31,11 @@ log = logging.getLogger("bunny.hand-retarget")
 #: Bumped when what the generated function computes changes (part of the cache key).
 OBJECTIVE_VERSION = 3
 
-_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+_AXES: dict[str, tuple[float, ...]] = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
+                                       "JointModelRZ": (0.0, 0.0, 1.0)}
 
 
-def _rotation(axis: tuple[float, float, float], q: ca.SX) -> ca.SX:
+def _rotation(axis: tuple[float, ...], q: ca.SX) -> ca.SX:
     """Rotation by ``q`` about a unit ``axis`` (Rodrigues)."""
     k = ca.DM(axis)
     K = ca.skew(k)
@@ -64,11 +65,15 @@ def objective_function(r: VectorRetargeter) -> ca.Function:
     p: list[ca.SX] = [ca.SX.zeros(3)]
     for j in range(1, m.njoints):
         kind = m.joints[j].shortname()
-        if kind not in _AXES:
+        if kind in _AXES:
+            axis = _AXES[kind]
+        elif kind == "JointModelRevoluteUnaligned":  # any other axis, as URDFs give (e.g. 0 0 -1)
+            axis = tuple(float(a) for a in m.joints[j].extract().axis)
+        else:
             raise ValueError(f"joint {m.names[j]!r} is a {kind}: the compiled objective writes revolute joints only")
         M = m.jointPlacements[j]
         parent = m.parents[j]
-        R.append(R[parent] @ ca.DM(M.rotation) @ _rotation(_AXES[kind], q[m.joints[j].idx_q]))
+        R.append(R[parent] @ ca.DM(M.rotation) @ _rotation(axis, q[m.joints[j].idx_q]))
         p.append(R[parent] @ ca.DM(M.translation) + p[parent])
     rows = [ca.DM(r._P[k]).T for k in range(len(r._P))]  # frames on the base keep their constant row
     for k, fid in r._moving:

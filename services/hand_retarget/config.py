@@ -16,7 +16,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from bunny.messages import Side, both_sides
+from bunny.messages import Side
+from bunny.robots.robotfile import Pose, Robot
 from bunny.service import ServiceConfig
 
 HANDS_DIR = Path(__file__).with_name("hands")
@@ -136,6 +137,35 @@ def load_hand_spec(path: str | Path) -> tuple[HandSpec, Path]:
     return HandSpec.model_validate(data), p.parent
 
 
+#: The output filter of a hand from a robot file: the shipped Ability files' (the robot file says
+#: nothing of filtering), its speed bound capped by the slowest joint's velocity limit.
+ROBOT_FILTER = FilterSpec(alpha=0.5, max_speed_rad_s=6.0, max_dt_s=0.05)
+
+
+def hand_spec_from_robot(robot: Robot, side: Side) -> tuple[HandSpec, str]:
+    """The ``side`` hand of a robot file as a hand spec, and its URDF text: the actuated joints in
+    wire order, the passive ones from the mimics (a named law stays exact), the vectors, the scale
+    and the operator frame as the robot file gives them."""
+    part, hand = robot.hands[side], robot.spec.hands[side]
+    R = np.round(Pose(rpy_rad=hand.operator_frame_rpy_rad).matrix()[:3, :3], 12) + 0.0  # exact 0 and 1
+    spec = HandSpec(
+        name=f"{robot.name}_{side}", side=side,
+        model=ModelSource(builtin="hand") if part.urdf_path is None else ModelSource(urdf=str(part.urdf_path)),
+        active_joints=list(part.joint_names),
+        full_joints=[j.name for j in part.urdf.joints if j.movable],
+        passive_joints=[PassiveJoint(joint=m.joint, source=m.source, multiplier=m.multiplier, offset_rad=m.offset_rad,
+                                     exact_law="ability_pip" if m.law == "ability_pip" else None)
+                        for m in part.mimics],
+        coupling="exact",
+        vectors=[KeypointVector(**v.model_dump()) for v in hand.vectors],
+        scale=hand.scale,
+        R_robot_operator=R.tolist(),
+        filter=ROBOT_FILTER.model_copy(update={"max_speed_rad_s": min(ROBOT_FILTER.max_speed_rad_s,
+                                                                      *(j.velocity_rad_s for j in part.joints))}),
+    )
+    return spec, part.urdf.text
+
+
 class SolverSpec(_Strict):
     """NLopt settings (per frame)."""
 
@@ -155,10 +185,9 @@ class SolverSpec(_Strict):
 
 
 class HandRetargetConfig(ServiceConfig):
-    hands: dict[Side, str] = Field(
-        default_factory=lambda: both_sides("left_ability.yaml", "right_ability.yaml"),
-        description="Hand file per side (bare names: the shipped files in hands/)",
-    )
+    hands: dict[Side, str] | None = Field(
+        default=None, description="Hand file per side (bare names: the shipped files in hands/, e.g. "
+        "right_ability_pinch.yaml); default: the robot file's hands")
     variant: Variant = "reduced"
     coupling: CouplingLaw | None = Field(default=None, description="Override every hand's coupling law")
     solver: SolverSpec = Field(default_factory=SolverSpec)

@@ -12,10 +12,11 @@ from bunny import keys
 from bunny.bus import Publisher, Received
 from bunny.logs import RateLimiter, fields
 from bunny.messages import SIDES, HandJointCommand, HandTrackingFrame, Side
+from bunny.robots.robotfile import Robot, load_robot
 from bunny.service import Service, main
 from bunny.stat_names import HandRetargetGauge as Gauge
 from bunny.stat_names import per_side
-from bunny_services.hand_retarget.config import HandRetargetConfig, load_hand_spec
+from bunny_services.hand_retarget.config import HandRetargetConfig, HandSpec, hand_spec_from_robot, load_hand_spec
 from bunny_services.hand_retarget.retarget import HandChannel
 
 
@@ -24,17 +25,17 @@ class HandRetarget(Service[HandRetargetConfig]):
 
     name = "hand-retarget"
     config_model = HandRetargetConfig
+    reads_robot_file = True
 
     def start(self) -> None:
         cfg = self.config
         self.channels: dict[Side, HandChannel] = {}
         self.pubs: dict[Side, Publisher[HandJointCommand]] = {}
         self._solve_ms: dict[Side, deque[float]] = {}
+        robot = load_robot(cfg.robot)
         for side in SIDES:
-            spec, base_dir = load_hand_spec(cfg.hands[side])
-            if spec.side != side:
-                raise ValueError(f"hand file {cfg.hands[side]} is for the {spec.side} hand, not {side}")
-            self.channels[side] = HandChannel(spec, spec.model_urdf(base_dir), variant=cfg.variant,
+            spec, urdf = self._hand(robot, side)
+            self.channels[side] = HandChannel(spec, urdf, variant=cfg.variant,
                                               coupling=cfg.coupling, solver=cfg.solver,
                                               max_keypoint_m=cfg.max_keypoint_m)
             self.pubs[side] = self.bus.publisher(keys.HAND_COMMAND(side=side))
@@ -45,6 +46,15 @@ class HandRetarget(Service[HandRetargetConfig]):
         self._pending: Received[HandTrackingFrame] | None = None
         self._wake = threading.Event()
         self.bus.subscribe(keys.HAND_FRAMES, self._on_frame)
+
+    def _hand(self, robot: Robot, side: Side) -> tuple[HandSpec, str]:
+        """The robot file's hand, or the hand file named for the side."""
+        if self.config.hands is None:
+            return hand_spec_from_robot(robot, side)
+        spec, base_dir = load_hand_spec(self.config.hands[side])
+        if spec.side != side:
+            raise ValueError(f"hand file {self.config.hands[side]} is for the {spec.side} hand, not {side}")
+        return spec, spec.model_urdf(base_dir)
 
     def _on_frame(self, received: Received[HandTrackingFrame]) -> None:
         # Latest wins: the worker solves the newest frame; one it never got to is counted.

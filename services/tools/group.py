@@ -74,6 +74,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", metavar="ENDPOINT", action="append", help="Zenoh endpoint to listen on")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     parser.add_argument("--log-format", choices=["text", "json"])
+    parser.add_argument("--robot", metavar="NAME_OR_FILE", help="the robot, for every member")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         members = members_from_args(args)

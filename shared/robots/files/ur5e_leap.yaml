@@ -30,7 +30,7 @@ hands:
       - {human_origin: 0, human_task: 8, robot_origin: base, robot_task: index_tip_head}
       - {human_origin: 0, human_task: 12, robot_origin: base, robot_task: middle_tip_head}
       - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip_head}
-    scale: 1.3
+    scale: 1.3  # minimises the mean vector error over the scripted poses (bench_hand_retarget.py)
     sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.1}
   left:
     urdf: leap_hand/leap_hand_left.urdf
@@ -46,7 +46,7 @@ hands:
       - {human_origin: 0, human_task: 8, robot_origin: base, robot_task: index_tip_head}
       - {human_origin: 0, human_task: 12, robot_origin: base, robot_task: middle_tip_head}
       - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip_head}
-    scale: 1.3
+    scale: 1.3  # minimises the mean vector error over the scripted poses (bench_hand_retarget.py)
     sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.1}
 mount:  # the hand's z (towards the fingers) along ee_link's x (out of the tool flange)
   right: {rpy_rad: [0.0, 1.5707963267948966, 0.0]}

@@ -29,7 +29,7 @@ hands:
       - {human_origin: 0, human_task: 12, robot_origin: base, robot_task: middle_tip}
       - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip}
       - {human_origin: 0, human_task: 20, robot_origin: base, robot_task: pinky_tip}
-    scale: 1.1
+    scale: 1.2  # minimises the mean vector error over the scripted poses (bench_hand_retarget.py)
     sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.05}
   left:
     urdf: ${BUNNY_INSPIRE_DIR}/inspire_hand_left.urdf
@@ -46,7 +46,7 @@ hands:
       - {human_origin: 0, human_task: 12, robot_origin: base, robot_task: middle_tip}
       - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip}
       - {human_origin: 0, human_task: 20, robot_origin: base, robot_task: pinky_tip}
-    scale: 1.1
+    scale: 1.2  # minimises the mean vector error over the scripted poses (bench_hand_retarget.py)
     sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.05}
 mount:  # the palm (the hand's +x) facing link7's +y, as the Ability hand's does
   right: {rpy_rad: [0.0, 0.0, 1.5707963267948966]}
