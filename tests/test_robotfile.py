@@ -28,8 +28,8 @@ def serial_arm_urdf(joints: int = 6, branch: bool = False, limits: bool = True) 
     """A user's arm: ``joints`` revolute joints in a chain base_link -> link1 ... -> tool0 (fixed)."""
     links = ["base_link"] + [f"link{i}" for i in range(1, joints + 1)] + ["tool0"]
     out = ['<?xml version="1.0"?>', '<robot name="user_arm">']
-    out += [f'  <link name="{n}"><collision><geometry><cylinder radius="0.04" length="0.2"/></geometry>'
-            '</collision></link>' for n in links]
+    out += [f'  <link name="{n}"><collision><origin xyz="0 0 0.1"/><geometry><cylinder radius="0.04" length="0.2"/>'
+            '</geometry></collision></link>' for n in links]  # each link above its joint
     for i in range(1, joints + 1):
         limit = '<limit lower="-3.0" upper="3.0" velocity="2.0" effort="50"/>' if limits else ""
         out.append(f'  <joint name="j{i}" type="revolute"><parent link="{links[i - 1]}"/><child link="{links[i]}"/>'
@@ -48,7 +48,8 @@ def serial_arm_urdf(joints: int = 6, branch: bool = False, limits: bool = True) 
 def _leap_hand(side: str, **extra: str) -> str:
     tips = "[thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head]"
     fields = {"urdf": f"{LEAP_DIR}/leap_hand_{side}.urdf", "base_link": "base", "fingertips": tips,
-              "operator_frame_rpy_rad": "[0, 0, 0]", "scale": "1.3", "sim": "{kp_nm_per_rad: 3.0}",
+              "operator_frame_rpy_rad": "[0, 0, 0]", "scale": "1.3",
+              "sim": "{kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.1}",
               "vectors": "\n" + "".join(f"      - {{human_origin: 0, human_task: {h}, robot_origin: base, "
                                         f"robot_task: {t}}}\n"
                                         for h, t in ((4, "thumb_tip_head"), (8, "index_tip_head")))}
@@ -68,7 +69,7 @@ def user_robot(tmp_path: Path, arm: str | None = None, arm_fields: str = "", han
           urdf: ${USER_ARM_DIR}/user_arm.urdf
           base_link: base_link
           flange_link: tool0
-          home_rad: [0.0, 0.5, 0.5, 0.0, 0.5, 0.0]
+          home_rad: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # straight up, clear of the table
           sim: {kp_nm_per_rad: 1000.0, damping_nms_per_rad: 20.0}
         """) + arm_fields + "hands:\n" + _leap_hand("right", **(hand_right or {})) + _leap_hand("left") + \
         textwrap.dedent("""\
@@ -221,7 +222,7 @@ def test_an_empty_range_and_a_home_outside_it(tmp_path: Path) -> None:
     path = user_robot(tmp_path, arm_fields="  limits: {j2: {lower_rad: 1.0, upper_rad: 1.0}}\n")
     ps = problems(path)
     assert any(f":{line_of(path, 'j2:')}: arm.limits.j2: joint j2: empty range [1.0, 1.0] rad" in p for p in ps)
-    assert any("arm.home_rad[1]: j2: 0.5 rad is outside [1.0, 1.0]" in p for p in ps)
+    assert any("arm.home_rad[1]: j2: 0.0 rad is outside [1.0, 1.0]" in p for p in ps)
 
 
 def test_a_mimic_that_points_nowhere(tmp_path: Path) -> None:

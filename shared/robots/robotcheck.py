@@ -2,10 +2,11 @@
 
 ``check`` loads a robot file against its URDFs (every problem, with its line, exit 1), then
 prints the joints and limits of the arm and hands, the mimic laws, fingertips, sensors and
-retargeting vectors, the collision spheres fitted to the URDFs' collision geometry
-(:mod:`bunny.robots.spheregen`, cached), and a reachability summary: of a grid over the
-workcell's task area (where the task suite moves objects, 5-30 cm above the table), the share the
-hand's grasp centre (halfway from its base to the open fingertips) reaches by position IK from each arm, as placed.
+retargeting vectors; the simulation scene (compiled, its servos holding home for 1 s); the
+collision spheres fitted to the URDFs' collision geometry (:mod:`bunny.robots.spheregen`,
+cached); and a reachability summary: of a grid over the workcell's task area (where the task
+suite moves objects, 5-30 cm above the table), the share the hand's grasp centre (halfway from
+its base to the open fingertips) reaches by position IK from each arm, as placed.
 """
 
 from __future__ import annotations
@@ -54,6 +55,40 @@ class Reach:
 
 
 @dataclass
+class SceneSummary:
+    """The simulation scene (:mod:`bunny.robots.mjscene`) after 1 s of its servos holding home."""
+
+    nq: int
+    actuators: int
+    couplings: int
+    touch_sensors: int
+    stable: bool
+    home_drift_rad: float  # the arms' largest joint error
+    contacts: int  # robot contacts at home (with the table, the pedestal, the floor)
+
+
+def scene_summary(robot: Robot, seconds: float = 1.0) -> SceneSummary:
+    import mujoco
+
+    from .mjscene import scene_spec
+
+    spec, names = scene_spec(robot)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    for side in SIDES:
+        for joint, q in zip(names.arm_joints[side], robot.spec.arm.home_rad, strict=True):
+            data.qpos[model.joint(joint).qposadr[0]] = q
+            data.ctrl[model.actuator(joint).id] = q
+    for _ in range(round(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    stable = bool(np.all(np.isfinite(data.qpos)))
+    drift = max(abs(data.qpos[model.joint(j).qposadr[0]] - q) for side in SIDES
+                for j, q in zip(names.arm_joints[side], robot.spec.arm.home_rad, strict=True))
+    return SceneSummary(model.nq, model.nu, model.neq, sum(len(v) for v in names.touch_sensors.values()), stable,
+                        float(drift) if stable else float("inf"), int(data.ncon))
+
+
+@dataclass
 class CheckReport:
     name: str
     file: str
@@ -61,6 +96,7 @@ class CheckReport:
     spheres: list[SphereSummary] = field(default_factory=list)
     reach: list[Reach] = field(default_factory=list)
     reach_either: float = 0.0  # share of the task area that at least one arm reaches
+    scene: SceneSummary | None = None
     warnings: list[str] = field(default_factory=list)
 
 
@@ -208,6 +244,12 @@ def check(robot: Robot, spheres: bool = True, reach: bool = True) -> CheckReport
                     out.spheres.append(_spheres(part, label, settings, Path(tmp)))
                 except SphereFitError as exc:
                     out.warnings.append(f"{label}: no collision spheres: {exc}")
+    out.scene = scene_summary(robot)
+    if not out.scene.stable or out.scene.home_drift_rad > 0.05:
+        out.warnings.append("the simulated arms do not hold home (sim gains: raise damping, or kp for heavy links)")
+    if out.scene.contacts:
+        out.warnings.append(f"at home the robot touches the workcell ({out.scene.contacts} contacts): check home_rad, "
+                            "placement and mount")
     if reach:
         grid = task_area_grid()
         out.reach = [arm_reach(robot, side, grid) for side in SIDES]
@@ -245,6 +287,11 @@ def render(report: CheckReport) -> str:
         for s in report.spheres:
             lines.append(f"  {s.part:<11} {s.spheres:>4} spheres on {s.links} links, {s.links_covered} covered, "
                          f"worst gap {1000 * s.worst_gap_m:.1f} mm{' (cached)' if s.cached else ''}")
+    if (sc := report.scene) is not None:
+        lines.append(f"\nsimulation: nq {sc.nq}, {sc.actuators} servos, {sc.couplings} couplings, "
+                     f"{sc.touch_sensors} touch sensors; 1 s holding home: "
+                     + (f"largest arm joint error {sc.home_drift_rad:.4f} rad, {sc.contacts} contacts"
+                        if sc.stable else "DIVERGED"))
     if report.reach:
         lines.append(f"\nreach (the hand's grasp centre, position IK within {1000 * REACH_TOLERANCE_M:.0f} mm, "
                      "over the task area):")

@@ -70,7 +70,8 @@ class SimGains(_Strict):
     """The simulated position servo: one value for every joint, or one per joint in wire order."""
 
     kp_nm_per_rad: float | list[float]
-    damping_nms_per_rad: float | list[float] = 0.0
+    #: Required: an undamped servo on a light finger link makes the simulation diverge.
+    damping_nms_per_rad: float | list[float]
 
 
 class ArmSpec(_Strict):
@@ -614,8 +615,8 @@ def _check_gains(g: SimGains, n: int, where: tuple[Any, ...], report: _Report) -
         values = v if isinstance(v, list) else [v]
         if isinstance(v, list) and len(v) != n:
             report.add((*where, key), f"has {len(v)} values for {n} joints (or give one value)")
-        if any(not math.isfinite(x) or x < 0 for x in values) or (key == "kp_nm_per_rad" and 0 in values):
-            report.add((*where, key), "gains must be finite; kp > 0, damping >= 0")
+        if any(not math.isfinite(x) or x <= 0 for x in values):
+            report.add((*where, key), "gains must be finite and > 0")
 
 
 def json_schema() -> dict[str, Any]:
