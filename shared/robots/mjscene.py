@@ -91,12 +91,12 @@ def scene_spec(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
     for name, box in (("table", TABLE_GEOM), ("pedestal", PEDESTAL_GEOM)):
         world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(box.center_m), size=list(box.half_size_m),
                        rgba=[0.6, 0.45, 0.3, 1])
-    names = {k: {} for k in ("arm_joints", "hand_joints", "actuators", "touch_sensors", "fingertip_sites")}
+    names: dict[str, dict[Side, tuple[str, ...]]] = {k: {} for k in ("arm_joints", "hand_joints", "actuators",
+                                                                     "touch_sensors", "fingertip_sites")}
     for side in SIDES:
-        got = _attach_side(scene, robot, side)
-        for k, v in got.items():
+        for k, v in _attach_side(scene, robot, side).items():
             names[k][side] = v
-    return scene, SceneNames(**names)  # type: ignore[arg-type]
+    return scene, SceneNames(**names)
 
 
 def _attach_side(scene: mujoco.MjSpec, robot: Robot, side: Side) -> dict[str, tuple[str, ...]]:
