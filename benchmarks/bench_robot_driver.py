@@ -49,7 +49,7 @@ def paced(seconds: float) -> dict[str, float]:
     lim = {s: (v.arm, v.hand) for s, v in sim.limits().items()}
     safety = SafetyController(lim, GuardConfig())
     safety.start(measured(sim.read_state()))
-    home = np.array(cfg.sim.home_q_rad)
+    home = sim.home_q_rad.copy()
     loop, stop = RateLoop(cfg.control_hz), threading.Event()
     t0 = time.monotonic()
     sim_t0 = sim.time_s

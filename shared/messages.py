@@ -44,7 +44,7 @@ Pose = Annotated[np.ndarray, ArraySpec("float64", (4, 4), homogeneous=True)]
 #: The joint poses of one hand: a Vision Pro skeleton has 25 or 27 joints.
 Skeleton = Annotated[np.ndarray, ArraySpec("float64", ((25, 27), 4, 4), homogeneous=True)]
 Vector = Annotated[np.ndarray, ArraySpec("float64", (None,))]
-ArmVector = Annotated[np.ndarray, ArraySpec("float64", (7,))]
+ArmVector = Annotated[np.ndarray, ArraySpec("float64", ((6, 7),))]  # an arm of 6 or 7 joints (the robot file's)
 
 
 class _Model(BaseModel):
@@ -118,10 +118,10 @@ class HandJointCommand(Message):
 
 
 class ArmJointCommand(Message):
-    """xArm7 joint targets for one side (arm-control -> robot-driver; also the applied command)."""
+    """Arm joint targets for one side, wire order (arm-control -> robot-driver; also the applied command)."""
 
     SCHEMA = "bunny.ArmJointCommand"
-    VERSION = (1, 0)
+    VERSION = (1, 1)  # 1.1: arms of 6 joints too
     MAX_BYTES = _COMMAND_MAX_BYTES
 
     side: Side
@@ -150,7 +150,7 @@ class JointState(Message):
     """Measured state of one arm and its hand (robot-driver, >= 100 Hz)."""
 
     SCHEMA = "bunny.JointState"
-    VERSION = (1, 0)
+    VERSION = (1, 1)  # 1.1: arms of 6 joints too
 
     side: Side
     stamp_ns: StampNs
@@ -164,15 +164,16 @@ class JointState(Message):
 
 
 class TactileFrame(Message):
-    """Raw FSR counts of one hand, wire order index 0-5, middle 6-11, ring 12-17, pinky 18-23, thumb 24-29."""
+    """Raw 12-bit counts of one hand's touch sensors, in the robot file's order (the Ability hand's
+    30 FSRs: index 0-5, middle 6-11, ring 12-17, pinky 18-23, thumb 24-29)."""
 
     SCHEMA = "bunny.TactileFrame"
-    VERSION = (1, 0)
+    VERSION = (1, 1)  # 1.1: any number of sensors
 
     side: Side
     stamp_ns: StampNs
     seq: Seq
-    fsr_counts: Annotated[np.ndarray, ArraySpec("uint16", (30,), bounds=(0, 4095))]
+    fsr_counts: Annotated[np.ndarray, ArraySpec("uint16", (None,), bounds=(0, 4095))]
 
 
 class CameraFrame(Message):

@@ -25,12 +25,13 @@ from bunny.messages import (
     ReleaseRequest,
     ResetRequest,
 )
+from bunny.robots.robotfile import load_robot
 from bunny.service import ServiceThread
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.service import RobotDriver
 from bunny_services.tools.testing import InProcessRouter, ServiceProcess, wait_for
 
-HOME = np.array(RobotDriverConfig().sim.home_q_rad)
+HOME = np.array(load_robot("xarm7-ability").spec.arm.home_rad)
 
 
 def config(router: InProcessRouter, **kw: object) -> RobotDriverConfig:

@@ -71,7 +71,7 @@ def test_scene_has_both_arms_hands_objects_cameras_and_30_touch_sensors_per_hand
 
 def test_a_commanded_joint_trajectory_is_tracked_within_one_degree(sim: MujocoSim) -> None:
     loop = Loop(sim)
-    home = np.array(sim.sim.home_q_rad)
+    home = sim.home_q_rad.copy()
     amp = np.array([0.3, 0.25, 0.3, 0.3, 0.4, 0.3, 0.5])
     hand_final = np.array([0.8, 0.6, 0.4, 0.2, 0.7, -0.9])
     for k in range(round(4.0 / CONTROL_DT)):
@@ -133,7 +133,7 @@ def test_a_scripted_grasp_of_the_box_gives_touch_on_the_fingers_that_touch_it_on
     # Palm down over the box, fingers pointing forward (+x): hand x = -y, y = -z, z = +x (world).
     R = np.column_stack([[0, -1, 0], [0, 0, -1], [1, 0, 0]])
     p_base = box - R @ np.array([-0.025, 0.039, 0.10])  # the box under the palm and index/middle
-    home = np.array(sim.sim.home_q_rad)
+    home = sim.home_q_rad.copy()
     waypoints = [home]
     for dz in (0.3, 0.15, 0.06, 0.0):  # above the box, then straight down
         waypoints.append(solve_ik(m, "right", waypoints[-1], "right_base",
@@ -176,7 +176,7 @@ def test_the_plush_toy_is_light_soft_and_a_side_grasp_lifts_it_and_holds_it_whil
     R_ee = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
     R_base = R_ee @ np.array(R_HANDBASE_EE).T
     grasp = p_toy + np.array([-0.112, -(workcell.TOY.body_radius_m + 0.017), 0.08 - p_toy[2]])
-    home = np.array(sim.sim.home_q_rad)
+    home = sim.home_q_rad.copy()
     left = SideTargets(home, np.zeros(6))
     thumb_out = np.array([0.1, 0.1, 0.1, 0.0, 0.0, -1.73])  # fingers open, thumb out of the palm
     grip = np.array([1.0, 0.95, 1.0, 1.14, 0.76, -1.74])  # what hand-retarget makes of the operator's grip
@@ -216,7 +216,7 @@ def test_touch_zones_reach_past_the_distal_capsule_surface_once() -> None:
 # ---------------------------------------------------------------------------- watchdog
 def test_when_commands_stop_the_arms_hold_within_100_ms_and_resume_without_a_step(sim: MujocoSim) -> None:
     loop = Loop(sim)
-    home = np.array(sim.sim.home_q_rad)
+    home = sim.home_q_rad.copy()
     sides = ("left", "right")
     for _ in range(round(2.0 / CONTROL_DT)):  # soft start to home + offset
         loop.tick({s: home + 0.1 for s in sides})
@@ -242,7 +242,7 @@ def test_when_commands_stop_the_arms_hold_within_100_ms_and_resume_without_a_ste
     assert all(g.arm.mode == "holding" for g in loop.safety.sides.values())
     # commands resume 0.8 rad away: the applied target ramps at the velocity cap
     n0 = len(loop.applied)
-    v_max = np.array(sim.config.safety.arm_v_max_rad_s)
+    v_max = sim.limits()["right"].arm.v_max_rad_s
     for _ in range(round(1.0 / CONTROL_DT)):
         loop.tick({s: home - 0.2 for s in sides})
         st = sim.read_state()
@@ -324,3 +324,52 @@ def test_offscreen_cameras_render_front_and_top_views_as_jpeg(sim: MujocoSim) ->
         assert np.abs(images["front"].astype(int) - images["top"].astype(int)).mean() > 5  # two views
     finally:
         renderer.close()
+
+
+def test_a_robot_file_robot_is_simulated_with_its_joints_sensors_and_limits(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The xArm7 with LEAP hands (its makers' URDFs): 7 arm and 16 hand joints in the robot file's
+    wire order, a touch sensor per fingertip, the URDF's limits and velocities, tracked commands, the
+    ee frame turned to the operator's axes. Nothing of the Ability hand is assumed."""
+    from robot_files import xarm7_leap
+
+    from bunny.robots.robotfile import Pose, load_robot
+
+    path = xarm7_leap(tmp_path)
+    robot = load_robot(path)
+    sim = MujocoSim(RobotDriverConfig(robot=str(path), sim={"realtime": False, "viewer": False}))
+    sim.connect()
+    try:
+        limits = sim.limits()["right"]
+        leap = robot.hands["right"]
+        np.testing.assert_allclose(limits.hand.lower_rad, leap.lower_rad)
+        np.testing.assert_allclose(limits.hand.v_max_rad_s, [j.velocity_rad_s for j in leap.joints])  # the URDF's
+        np.testing.assert_allclose(limits.arm.v_max_rad_s, [j.velocity_rad_s for j in robot.arm["right"].joints])
+        st = sim.read_state()["left"]
+        assert st.arm_q_rad.shape == (7,) and st.hand_q_rad.shape == (16,) and st.fsr_counts.shape == (4,)
+        np.testing.assert_allclose(st.arm_q_rad, robot.spec.arm.home_rad, atol=1e-9)
+        loop = Loop(sim)
+        target = {s: np.clip(np.full(16, 0.6), h.lower_rad + 0.02, h.upper_rad - 0.02)  # (the left thumb mirrors)
+                  for s, h in robot.hands.items()}
+        arm_target = sim.home_q_rad + 0.1
+        for _ in range(round(2.0 / CONTROL_DT)):
+            loop.tick({s: arm_target for s in ("left", "right")}, target)
+        for side, st in sim.read_state().items():
+            np.testing.assert_allclose(st.arm_q_rad, arm_target, atol=np.radians(1))
+            np.testing.assert_allclose(st.hand_q_rad, target[side], atol=0.05)  # no passive joints: full = actuated
+        _, names, T = sim.scene_state()
+        T_ee = T[names.index("right_ee")]
+        base = sim.model.body("right_hand_base")
+        R_op = Pose(rpy_rad=robot.spec.hands["right"].operator_frame_rpy_rad).matrix()[:3, :3]
+        np.testing.assert_allclose(T_ee[:3, :3], sim.data.xmat[base.id].reshape(3, 3) @ R_op, atol=1e-9)
+    finally:
+        sim.disconnect()
+
+
+def test_the_hardware_backend_refuses_another_robot(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from robot_files import xarm7_leap
+
+    from bunny_services.robot_driver.drivers.base import DriverError
+    from bunny_services.robot_driver.drivers.hardware import HardwareDriver
+
+    with pytest.raises(DriverError, match="drives the xarm7-ability robot only"):
+        HardwareDriver(RobotDriverConfig(robot=str(xarm7_leap(tmp_path)), backend="hardware"))

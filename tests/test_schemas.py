@@ -49,7 +49,7 @@ def test_a_wrong_shape_or_dtype_fails_schema_validation_too() -> None:
 
     schema = json.loads((DEFAULT_DIR / "bunny.ArmJointCommand.json").read_text())
     body = msgpack.unpackb(encode(examples(model_strategy(ArmJointCommand), 1)[0]))[3]
-    body["q_rad"]["shape"] = [6]
+    body["q_rad"]["shape"] = [5]  # an arm has 6 or 7 joints
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(_as_json(body), schema)
     body["q_rad"]["shape"], body["q_rad"]["dtype"] = [7], "<f4"

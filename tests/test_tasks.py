@@ -174,7 +174,7 @@ def test_the_cup_is_stiff_and_the_side_grasp_holds_it_through_the_carry_and_the_
         R_ee = R_PALM_IN["right"]
         to_base = np.array(R_HANDBASE_EE).T  # the ee frame is the hand base turned by R_HANDBASE_EE
         grasp = p_cup + CUP_GRASP_M
-        home = np.array(sim.sim.home_q_rad)
+        home = sim.home_q_rad.copy()
         left = SideTargets(home, np.zeros(6))
         thumb_out = np.array([0.1, 0.1, 0.1, 0.0, 0.0, -1.73])  # fingers open, thumb out of the palm
         grip = np.array([1.0, 0.95, 1.0, 1.14, 0.76, -1.74])  # what hand-retarget makes of GRIP

@@ -11,6 +11,7 @@ from bunny.messages import SIDES, Side, both_sides
 from bunny.service import ServiceConfig
 
 ARM_V_MAX_DEFAULT_RAD_S = [0.8, 0.8, 0.8, 0.8, 1.0, 1.0, 1.5]  # the public Bunny client's caps
+HAND_V_MAX_DEFAULT_RAD_S = 6.0
 XARM_MAX_SPEED_RAD_S = math.pi  # the real arm's limit (docs/robots.md): no cap may exceed it
 
 
@@ -23,10 +24,12 @@ class SafetyConfig(_Section):
     clock_skew_s: float = Field(default=0.05, ge=0, le=1, description=(
         "How far the commanding hosts' wall clocks may be from this one's (keep them NTP/PTP-synchronised): "
         "a command stamped more than command_timeout_s + this ago, or this far ahead, is rejected"))
-    arm_v_max_rad_s: list[float] = Field(default_factory=lambda: list(ARM_V_MAX_DEFAULT_RAD_S),
-                                         min_length=7, max_length=7)
-    hand_v_max_rad_s: list[float] = Field(default_factory=lambda: [6.0] * 6, min_length=6, max_length=6,
-                                          description="Active hand joints, wire order")
+    arm_v_max_rad_s: list[float] | None = Field(
+        default=None, min_length=6, max_length=7, description="Arm joint speed caps, wire order (None: the robot's; "
+        f"the project's robot: {ARM_V_MAX_DEFAULT_RAD_S}, the public Bunny client's)")
+    hand_v_max_rad_s: list[float] | None = Field(
+        default=None, min_length=1, description="Active hand joints, wire order (None: the robot's; the "
+        f"project's robot: {HAND_V_MAX_DEFAULT_RAD_S} each)")
     limit_margin_rad: float = Field(default=0.01, ge=0, le=0.2, description="Stay this far inside joint ranges")
     soft_start_scale: float = Field(default=1 / 3, gt=0, le=1,
                                     description="Speed fraction until the first commanded pose is reached")
@@ -34,15 +37,15 @@ class SafetyConfig(_Section):
 
     @field_validator("arm_v_max_rad_s")
     @classmethod
-    def _arm_caps(cls, v: list[float]) -> list[float]:
-        if any(not 0 < x <= XARM_MAX_SPEED_RAD_S for x in v):
+    def _arm_caps(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and any(not 0 < x <= XARM_MAX_SPEED_RAD_S for x in v):
             raise ValueError(f"arm speed caps must be in (0, {XARM_MAX_SPEED_RAD_S:.4f}] rad/s")
         return v
 
     @field_validator("hand_v_max_rad_s")
     @classmethod
-    def _hand_caps(cls, v: list[float]) -> list[float]:
-        if any(not 0 < x <= 20 for x in v):
+    def _hand_caps(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and any(not 0 < x <= 20 for x in v):
             raise ValueError("hand speed caps must be in (0, 20] rad/s")
         return v
 
@@ -71,8 +74,8 @@ class SimConfig(_Section):
     realtime: bool = Field(default=True, description="Pace physics with the wall clock (False: step on demand)")
     viewer: bool | Literal["auto"] = Field(default="auto",
                                            description="auto: the interactive viewer only when $DISPLAY is set")
-    home_q_rad: list[float] = Field(default_factory=lambda: [0.0, -0.6, 0.0, 0.9, 0.0, 1.5, 0.0],
-                                    min_length=7, max_length=7, description="Arm pose after a reset")
+    home_q_rad: list[float] | None = Field(default=None, min_length=6, max_length=7,
+                                           description="Arm pose after a reset (None: the robot file's home)")
     object_seed: int | None = Field(default=None, ge=0, description="Object placement at start (None: nominal)")
     scene_hz: float = Field(default=50.0, ge=0, le=500, description="SceneState (objects, ee frames) rate; 0: off")
     max_catchup_steps: int = Field(default=50, ge=1, description="After a stall, drop time beyond this many steps")

@@ -1,11 +1,12 @@
-"""The simulated workcell: the generated bimanual robots plus graspable objects and cameras.
+"""The simulated workcell: the robot file's bimanual robot plus graspable objects and cameras.
 
-Pure MuJoCo (no bus). The robot part comes from :func:`bunny.robots.build_mjcf` unchanged; this
-module adds, with ``mujoco.MjSpec``, the objects :mod:`bunny.workcell` describes: a box, a plastic
-cup (a cylinder, stiff contacts, ``CUP``), a soft toy (a slim plush "bunny": a cylinder body, a
-sphere head, visual ears; soft contacts, ``TOY``), a bin, a carton, each on a free joint, and
-the two cameras of the paper (front, top). Object geoms use contype = conaffinity = 1, so they
-collide with the robot geoms (contype 2, conaffinity 1), the table and each other.
+Pure MuJoCo (no bus). The robot comes from the robot file (:mod:`bunny.robots.mjscene`; the
+project's robot is :func:`bunny.robots.build_mjcf` unchanged); this module adds, with
+``mujoco.MjSpec``, the objects :mod:`bunny.workcell` describes: a box, a plastic cup (a cylinder,
+stiff contacts, ``CUP``), a soft toy (a slim plush "bunny": a cylinder body, a sphere head, visual
+ears; soft contacts, ``TOY``), a bin, a carton, each on a free joint, and the two cameras of the
+paper (front, top). Object geoms use contype = conaffinity = 1, so they collide with the robot
+geoms (contype 2, conaffinity 1), the table and each other.
 """
 
 from __future__ import annotations
@@ -13,7 +14,11 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from bunny.robots import HAND_LINK_NAMES, build_mjcf, scene_names
+from bunny.messages import SIDES
+from bunny.robots import scene_names
+from bunny.robots.mjscene import SceneNames, scene_spec
+from bunny.robots.robotfile import Robot, load_robot
+from bunny.service import DEFAULT_ROBOT
 from bunny.workcell import (
     BIN_FLOOR_M,
     BIN_HALF_M,
@@ -104,11 +109,14 @@ def fit_touch_zones(spec: mujoco.MjSpec, margin_m: float = 0.002) -> int:
     return resized
 
 
-def build_scene_spec(touch_margin_m: float = 0.002) -> mujoco.MjSpec:
-    """The bimanual robots, table, objects (free joints ``<name>_free``), cameras, touch zones."""
-    spec = mujoco.MjSpec.from_string(build_mjcf("bimanual"))
-    fit_touch_zones(spec, touch_margin_m)
-    hand_bodies = {n for s in ("left", "right") for n in scene_names(s, ("base", *HAND_LINK_NAMES))}
+def build_scene_spec(robot: Robot | None = None, touch_margin_m: float = 0.002) -> tuple[mujoco.MjSpec, SceneNames]:
+    """The robot (default: the project's), table, objects (free joints ``<name>_free``), cameras, and
+    the names of the robot's joints, actuators and sensors in it."""
+    robot = robot if robot is not None else load_robot(DEFAULT_ROBOT)
+    spec, names = scene_spec(robot)
+    if robot.arm["right"].urdf_path is None and all(h.urdf_path is None for h in robot.hands.values()):
+        fit_touch_zones(spec, touch_margin_m)  # the generated Ability hands' FSR sites
+    hand_bodies = {n for s in SIDES for n in names.hand_bodies[s]}
     for geom in spec.geoms:
         if geom.parent.name in hand_bodies:
             geom.friction = [HAND_FRICTION, *geom.friction[1:]]
@@ -121,11 +129,11 @@ def build_scene_spec(touch_margin_m: float = 0.002) -> mujoco.MjSpec:
     world.add_camera(name="front", pos=[1.65, 0.0, 0.55], xyaxes=[0, 1, 0, -0.35, 0, 1], fovy=50)
     world.add_camera(name="top", pos=[0.55, 0.0, 1.4], xyaxes=[0, 1, 0, -1, 0, 0], fovy=60)
     world.add_light(name="fill", pos=[1.2, 0, 1.5], dir=[-0.5, 0, -1], diffuse=[0.4, 0.4, 0.4])
-    return spec
+    return spec, names
 
 
-def build_scene(touch_margin_m: float = 0.002) -> mujoco.MjModel:
-    return build_scene_spec(touch_margin_m).compile()
+def build_scene(robot: Robot | None = None, touch_margin_m: float = 0.002) -> mujoco.MjModel:
+    return build_scene_spec(robot, touch_margin_m)[0].compile()
 
 
 def place_objects(model: mujoco.MjModel, data: mujoco.MjData,

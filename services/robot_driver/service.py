@@ -53,6 +53,7 @@ class RobotDriver(Service[RobotDriverConfig]):
 
     name = "robot-driver"
     config_model = RobotDriverConfig
+    reads_robot_file = True
 
     def __init__(self, config: RobotDriverConfig, bus: Bus) -> None:
         super().__init__(config, bus)

@@ -43,6 +43,8 @@ class SceneNames:
 
     arm_joints: dict[Side, tuple[str, ...]]
     hand_joints: dict[Side, tuple[str, ...]]  # the actuated ones
+    hand_full_joints: dict[Side, tuple[str, ...]]  # every hand joint, passive ones included (URDF order)
+    hand_bodies: dict[Side, tuple[str, ...]]  # the hand base first
     actuators: dict[Side, tuple[str, ...]]  # the arm's, then the hand's
     touch_sensors: dict[Side, tuple[str, ...]]
     fingertip_sites: dict[Side, tuple[str, ...]]
@@ -92,7 +94,8 @@ def scene_spec(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
         world.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(box.center_m), size=list(box.half_size_m),
                        rgba=[0.6, 0.45, 0.3, 1])
     names: dict[str, dict[Side, tuple[str, ...]]] = {k: {} for k in ("arm_joints", "hand_joints", "actuators",
-                                                                     "touch_sensors", "fingertip_sites")}
+                                                                     "touch_sensors", "fingertip_sites",
+                                                                     "hand_full_joints", "hand_bodies")}
     for side in SIDES:
         for k, v in _attach_side(scene, robot, side).items():
             names[k][side] = v
@@ -152,16 +155,21 @@ def _attach_side(scene: mujoco.MjSpec, robot: Robot, side: Side) -> dict[str, tu
             sensors.append(site.name)
     for name in sensors:
         scene.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_TOUCH, objtype=mujoco.mjtObj.mjOBJ_SITE, objname=name)
+    bodies = [b.name for b in scene.bodies if b.name.startswith(hand_prefix)]
+    bodies.remove(hand_prefix + hand_part.base_link)
     return {"arm_joints": arm_joints, "hand_joints": hand_joints, "actuators": tuple(actuators),
-            "touch_sensors": tuple(sensors), "fingertip_sites": tuple(tips)}
+            "touch_sensors": tuple(sensors), "fingertip_sites": tuple(tips),
+            "hand_full_joints": tuple(hand_prefix + n for n in hand_part.full_joint_names),
+            "hand_bodies": (hand_prefix + hand_part.base_link, *bodies)}
 
 
 def _builtin(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
-    from . import build_mjcf
+    from . import HAND_LINK_NAMES, build_mjcf
 
     spec = mujoco.MjSpec.from_string(build_mjcf("bimanual"))
     names: dict[str, dict[Side, tuple[str, ...]]] = {k: {} for k in ("arm_joints", "hand_joints", "actuators",
-                                                                     "touch_sensors", "fingertip_sites")}
+                                                                     "touch_sensors", "fingertip_sites",
+                                                                     "hand_full_joints", "hand_bodies")}
     for side in SIDES:
         p = SCENE_PREFIX[side]
         names["arm_joints"][side] = tuple(p + n for n in robot.arm[side].joint_names)
@@ -169,4 +177,6 @@ def _builtin(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
         names["actuators"][side] = names["arm_joints"][side] + names["hand_joints"][side]
         names["touch_sensors"][side] = tuple(p + s.name for s in robot.spec.hands[side].touch_sensors)
         names["fingertip_sites"][side] = tuple(p + t for t in robot.spec.hands[side].fingertips)
+        names["hand_full_joints"][side] = tuple(p + n for n in robot.hands[side].full_joint_names)
+        names["hand_bodies"][side] = tuple(p + n for n in HAND_LINK_NAMES)  # the base first
     return spec, SceneNames(**names)

@@ -393,6 +393,11 @@ class Part:
         return tuple(j.name for j in self.joints)
 
     @property
+    def full_joint_names(self) -> tuple[str, ...]:
+        """Every movable joint of the URDF, passive ones included, in the URDF's order (a hand's state)."""
+        return tuple(j.name for j in self.urdf.joints if j.movable)
+
+    @property
     def lower_rad(self) -> np.ndarray:
         return np.array([j.lower_rad for j in self.joints])
 

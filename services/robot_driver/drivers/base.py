@@ -3,9 +3,9 @@
 A driver moves both sides (arm + hand per side). The service calls, from one thread:
 ``connect()`` once, then per control tick ``apply(targets)`` (already clamped by the safety
 layer) and ``read_state()``, ``stop()`` on an emergency stop, ``disconnect()`` at the end.
-Units: radians, rad/s; the hand's targets are its 6 active joints in wire order
-(:data:`bunny.robots.HAND_ACTIVE_JOINT_NAMES`), its state is all 10 joints in
-:data:`bunny.robots.HAND_JOINT_NAMES` order.
+Units: radians, rad/s; the joints are the robot file's: an arm's in wire order, a hand's targets
+its actuated joints in wire order, its state all its joints, passive ones included (the Ability
+hand: :data:`bunny.robots.HAND_ACTIVE_JOINT_NAMES`, :data:`bunny.robots.HAND_JOINT_NAMES`).
 """
 
 from __future__ import annotations
@@ -18,9 +18,11 @@ import numpy as np
 
 from bunny.errors import BunnyError
 from bunny.messages import Side
+from bunny.robots.robotfile import Robot
+from bunny.service import DEFAULT_ROBOT
 from bunny.workcell import Layout
 
-from ..config import RobotDriverConfig
+from ..config import ARM_V_MAX_DEFAULT_RAD_S, HAND_V_MAX_DEFAULT_RAD_S, RobotDriverConfig
 from ..safety import JointLimits
 
 
@@ -32,17 +34,21 @@ class DriverError(BunnyError, RuntimeError):
 class SideState:
     """What one side measures."""
 
-    arm_q_rad: np.ndarray  # (7,)
-    arm_dq_rad_s: np.ndarray  # (7,)
-    arm_effort_nm: np.ndarray  # (7,)
-    hand_q_rad: np.ndarray  # (10,) HAND_JOINT_NAMES order
-    hand_dq_rad_s: np.ndarray  # (10,)
-    hand_effort: np.ndarray  # (10,) Nm in simulation, A on the real hand
-    fsr_counts: np.ndarray | None  # (30,) uint16 0..4095, wire order; None: no new reading
+    arm_q_rad: np.ndarray  # (arm joints,) wire order
+    arm_dq_rad_s: np.ndarray
+    arm_effort_nm: np.ndarray
+    hand_q_rad: np.ndarray  # (hand joints,) all of them, passive ones included (the Ability's: HAND_JOINT_NAMES)
+    hand_dq_rad_s: np.ndarray
+    hand_effort: np.ndarray  # Nm in simulation, A on the real hand
+    fsr_counts: np.ndarray | None  # (sensors,) uint16 0..4095, wire order; None: no new reading
     hand_ok: bool = True  # False while the hand is unreachable (values are the last known)
+    #: Where the actuated joints (wire order) are in ``hand_q_rad`` (None: the Ability hand's).
+    hand_active_in_full: np.ndarray | None = None
 
     @property
     def hand_active_q_rad(self) -> np.ndarray:
+        if self.hand_active_in_full is not None:
+            return self.hand_q_rad[self.hand_active_in_full]
         from bunny.robots import HAND_ACTIVE_JOINT_NAMES, HAND_JOINT_NAMES
 
         return self.hand_q_rad[[HAND_JOINT_NAMES.index(n) for n in HAND_ACTIVE_JOINT_NAMES]]
@@ -50,8 +56,8 @@ class SideState:
 
 @dataclass(frozen=True)
 class SideTargets:
-    arm_q_rad: np.ndarray  # (7,)
-    hand_q_rad: np.ndarray  # (6,) active joints, wire order
+    arm_q_rad: np.ndarray  # (arm joints,) wire order
+    hand_q_rad: np.ndarray  # (actuated hand joints,) wire order
 
 
 @dataclass(frozen=True)
@@ -95,6 +101,23 @@ class Driver(ABC):
 
     def gauges(self) -> dict[str, float]:
         return {}
+
+
+def speed_caps(config: RobotDriverConfig, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(arm, hand) joint speed caps, wire order: the config's, else the robot's: the project's robot
+    keeps the public Bunny client's arm caps and 6 rad/s on the hand; another robot gets its robot
+    file's velocity limits (set teleoperation caps there, as ``velocity_rad_s`` overrides)."""
+    s = config.safety
+    default = robot.name == DEFAULT_ROBOT
+    arm = s.arm_v_max_rad_s if s.arm_v_max_rad_s is not None else (
+        ARM_V_MAX_DEFAULT_RAD_S if default else [j.velocity_rad_s for j in robot.arm["right"].joints])
+    hand = s.hand_v_max_rad_s if s.hand_v_max_rad_s is not None else (
+        [HAND_V_MAX_DEFAULT_RAD_S] * len(robot.hands["right"].joints) if default
+        else [j.velocity_rad_s for j in robot.hands["right"].joints])
+    if len(arm) != len(robot.arm["right"].joints) or len(hand) != len(robot.hands["right"].joints):
+        raise DriverError(f"safety speed caps: {len(arm)} arm and {len(hand)} hand values for the {robot.name} robot's "
+                          f"{len(robot.arm['right'].joints)} and {len(robot.hands['right'].joints)} joints")
+    return np.array(arm, dtype=float), np.array(hand, dtype=float)
 
 
 #: A backend is built from the service's whole config (it reads its own section of it).

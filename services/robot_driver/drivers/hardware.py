@@ -16,6 +16,8 @@ import numpy as np
 
 from bunny.messages import Side
 from bunny.robots import ARM_JOINT_NAMES, HAND_ACTIVE_JOINT_NAMES, HAND_JOINT_NAMES
+from bunny.robots.robotfile import load_robot
+from bunny.service import DEFAULT_ROBOT
 
 from ..config import RobotDriverConfig
 from ..safety import JointLimits
@@ -28,6 +30,7 @@ from .base import (
     SideTargets,
     hand_full_from_active,
     register,
+    speed_caps,
 )
 from .xarm import XArm, _sdk_api
 
@@ -39,14 +42,17 @@ def model_limits(config: RobotDriverConfig) -> SideLimits:
     m = load_mujoco("arm_hand", "right")
     arm = np.array([m.joint(n).range for n in ARM_JOINT_NAMES])
     hand = np.array([m.joint(n).range for n in HAND_ACTIVE_JOINT_NAMES])
-    s = config.safety
-    return SideLimits(JointLimits(arm[:, 0].copy(), arm[:, 1].copy(), np.array(s.arm_v_max_rad_s)),
-                      JointLimits(hand[:, 0].copy(), hand[:, 1].copy(), np.array(s.hand_v_max_rad_s)))
+    arm_v, hand_v = speed_caps(config, load_robot(DEFAULT_ROBOT))
+    return SideLimits(JointLimits(arm[:, 0].copy(), arm[:, 1].copy(), arm_v),
+                      JointLimits(hand[:, 0].copy(), hand[:, 1].copy(), hand_v))
 
 
 class HardwareDriver(Driver):
     def __init__(self, config: RobotDriverConfig, *, make_xarm_api: Callable[[str], Any] = _sdk_api,
                  open_serial: Callable[[str, int], Any] | None = None) -> None:
+        if config.robot != DEFAULT_ROBOT:
+            raise DriverError(f"the hardware backend drives the {DEFAULT_ROBOT} robot only (xArm7 + Ability hands), "
+                              f"not robot={config.robot}")
         self.config = config
         self._limits = model_limits(config)
         dt = 1.0 / config.control_hz

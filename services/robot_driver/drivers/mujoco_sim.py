@@ -1,4 +1,4 @@
-"""MuJoCo backend (the default): two xArm7 + Ability hands, a table with objects, touch sensors.
+"""MuJoCo backend (the default): the robot file's two arms and hands, a table with objects, touch sensors.
 
 Physics runs in its own thread at the model's timestep (2 ms: 500 Hz) paced by the wall clock
 (``sim.realtime``), or on demand through :meth:`MujocoSim.advance` (tests, benchmarks).
@@ -20,20 +20,14 @@ import numpy as np
 
 from bunny import workcell
 from bunny.messages import SIDES, Side
-from bunny.robots import (
-    ARM_JOINT_NAMES,
-    FSR_SITE_NAMES,
-    HAND_ACTIVE_JOINT_NAMES,
-    HAND_JOINT_NAMES,
-    R_HANDBASE_EE,
-    scene_names,
-)
+from bunny.robots.mjscene import SceneNames
+from bunny.robots.robotfile import Pose, Robot, load_robot
 
 from .. import scene as scn
 from ..config import RobotDriverConfig, SimConfig
 from ..safety import JointLimits
 from ..touch import FsrModel, FsrParams
-from .base import Driver, DriverError, SideLimits, SideState, SideTargets, register
+from .base import Driver, DriverError, SideLimits, SideState, SideTargets, register, speed_caps
 
 log = logging.getLogger("bunny.robot-driver.sim")
 
@@ -42,23 +36,26 @@ FrameSink = Callable[[str, int, bytes, int, int], None]
 
 
 class _SideIndex:
-    """Addresses of one side's joints, actuators and sensors in the compiled scene."""
+    """Addresses of one side's joints, actuators and sensors in the compiled scene (the robot file's
+    wire order; a hand's state is all its joints, passive ones included)."""
 
-    def __init__(self, model: mujoco.MjModel, side: Side) -> None:
-        def joints(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-            js = [model.joint(n) for n in scene_names(side, names)]
+    def __init__(self, model: mujoco.MjModel, names: SceneNames, side: Side) -> None:
+        def joints(scene_joints: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+            js = [model.joint(n) for n in scene_joints]
             return (np.array([j.qposadr[0] for j in js]), np.array([j.dofadr[0] for j in js]))
 
-        self.arm_qpos, self.arm_dof = joints(ARM_JOINT_NAMES)
-        self.hand_qpos, self.hand_dof = joints(HAND_JOINT_NAMES)
-        self.arm_ctrl = np.array([model.actuator(n).id for n in scene_names(side, ARM_JOINT_NAMES)])
-        self.hand_ctrl = np.array([model.actuator(n).id for n in scene_names(side, HAND_ACTIVE_JOINT_NAMES)])
-        self.arm_range = np.array([model.joint(n).range for n in scene_names(side, ARM_JOINT_NAMES)])
-        self.hand_range = np.array([model.joint(n).range for n in scene_names(side, HAND_ACTIVE_JOINT_NAMES)])
-        sensors = [model.sensor(n) for n in scene_names(side, FSR_SITE_NAMES)]
+        arm, hand, full = names.arm_joints[side], names.hand_joints[side], names.hand_full_joints[side]
+        self.arm_qpos, self.arm_dof = joints(arm)
+        self.hand_qpos, self.hand_dof = joints(full)
+        self.active_in_full = np.array([full.index(n) for n in hand])
+        self.arm_ctrl = np.array([model.actuator(n).id for n in arm])
+        self.hand_ctrl = np.array([model.actuator(n).id for n in hand])
+        self.arm_range = np.array([model.joint(n).range for n in arm])
+        self.hand_range = np.array([model.joint(n).range for n in hand])
+        sensors = [model.sensor(n) for n in names.touch_sensors[side]]
         if any(s.type[0] != mujoco.mjtSensor.mjSENS_TOUCH for s in sensors):
             raise DriverError("FSR sensors of the scene are not touch sensors")
-        self.fsr_adr = np.array([s.adr[0] for s in sensors])
+        self.fsr_adr = np.array([s.adr[0] for s in sensors], dtype=int)
 
 
 class MujocoSim(Driver):
@@ -67,6 +64,10 @@ class MujocoSim(Driver):
     def __init__(self, config: RobotDriverConfig, *, on_frame: FrameSink | None = None) -> None:
         self.config = config
         self.sim: SimConfig = config.sim
+        self.robot: Robot = load_robot(config.robot)
+        #: Where a reset puts the arms: the config's, else the robot file's.
+        self.home_q_rad = np.array(self.sim.home_q_rad if self.sim.home_q_rad is not None
+                                   else self.robot.spec.arm.home_rad)
         self.on_frame = on_frame
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
@@ -86,19 +87,25 @@ class MujocoSim(Driver):
 
     # ------------------------------------------------------------------ lifecycle
     def connect(self) -> None:
-        self.model = scn.build_scene()
+        spec, names = scn.build_scene_spec(self.robot)
+        self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
-        self._idx = {s: _SideIndex(self.model, s) for s in ("left", "right")}
-        # scene state: each object's body frame; each side's ee frame = its hand base rotated
-        ee = {f"{s}_ee": f"{scene_names(s, ('base',))[0]}" for s in ("left", "right")}
-        names = [o.name for o in workcell.OBJECTS] + list(ee)
-        self._scene_names = tuple(names)
-        self._scene_bodies = np.array([self.model.body(ee.get(n, n)).id for n in names])
-        R = np.array(R_HANDBASE_EE)
-        self._scene_R_body_frame = np.stack([R if n in ee else np.eye(3) for n in names])
+        self._idx = {s: _SideIndex(self.model, names, s) for s in SIDES}
+        if len(self.home_q_rad) != len(self._idx["right"].arm_qpos):
+            raise DriverError(f"sim.home_q_rad has {len(self.home_q_rad)} values for the "
+                              f"{len(self._idx['right'].arm_qpos)} joints of the {self.robot.name} arm")
+        # scene state: each object's body frame; each side's ee frame = its hand base, turned to the
+        # operator's hand frame (x out of the palm, z towards the fingers)
+        ee = {f"{s}_ee": names.hand_bodies[s][0] for s in SIDES}
+        R_ee = {f"{s}_ee": Pose(rpy_rad=self.robot.spec.hands[s].operator_frame_rpy_rad).matrix()[:3, :3]
+                for s in SIDES}
+        scene_objects = [o.name for o in workcell.OBJECTS] + list(ee)
+        self._scene_names = tuple(scene_objects)
+        self._scene_bodies = np.array([self.model.body(ee.get(n, n)).id for n in scene_objects])
+        self._scene_R_body_frame = np.stack([R_ee.get(n, np.eye(3)) for n in scene_objects])
         t = self.sim.touch
         self._fsr = {s: FsrModel(FsrParams(t.counts_per_newton, t.bias_counts_max, t.drift_counts_per_sqrt_s,
-                                           t.noise_counts, t.seed + i), n=len(FSR_SITE_NAMES))
+                                           t.noise_counts, t.seed + i), n=len(self._idx[s].fsr_adr))
                      for i, s in enumerate(SIDES)}
         self.reset(self.sim.object_seed)
         self._stop.clear()
@@ -122,13 +129,13 @@ class MujocoSim(Driver):
 
     # ------------------------------------------------------------------ the interface
     def limits(self) -> dict[Side, SideLimits]:
-        s = self.config.safety
+        arm_v, hand_v = speed_caps(self.config, self.robot)
         out = {}
         for side in self.config.sides:
             i = self._idx[side]
             out[side] = SideLimits(
-                JointLimits(i.arm_range[:, 0].copy(), i.arm_range[:, 1].copy(), np.array(s.arm_v_max_rad_s)),
-                JointLimits(i.hand_range[:, 0].copy(), i.hand_range[:, 1].copy(), np.array(s.hand_v_max_rad_s)),
+                JointLimits(i.arm_range[:, 0].copy(), i.arm_range[:, 1].copy(), arm_v),
+                JointLimits(i.hand_range[:, 0].copy(), i.hand_range[:, 1].copy(), hand_v),
             )
         return out
 
@@ -147,7 +154,7 @@ class MujocoSim(Driver):
             out[side] = SideState(
                 arm_q_rad=qpos[i.arm_qpos], arm_dq_rad_s=qvel[i.arm_dof], arm_effort_nm=qfrc[i.arm_dof],
                 hand_q_rad=qpos[i.hand_qpos], hand_dq_rad_s=qvel[i.hand_dof], hand_effort=qfrc[i.hand_dof],
-                fsr_counts=self._fsr[side].counts(sens[i.fsr_adr], dt),
+                fsr_counts=self._fsr[side].counts(sens[i.fsr_adr], dt), hand_active_in_full=i.active_in_full,
             )
         return out
 
@@ -165,7 +172,7 @@ class MujocoSim(Driver):
         with self.lock:
             for i in self._idx.values():
                 d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
-                d.ctrl[i.hand_ctrl] = np.clip(d.qpos[i.hand_qpos][_ACTIVE_IN_FULL], i.hand_range[:, 0],
+                d.ctrl[i.hand_ctrl] = np.clip(d.qpos[i.hand_qpos][i.active_in_full], i.hand_range[:, 0],
                                               i.hand_range[:, 1])
 
     def reset(self, seed: int | None, layout: workcell.Layout | None = None) -> None:
@@ -179,7 +186,7 @@ class MujocoSim(Driver):
         poses = workcell.object_poses(seed) if layout is None else workcell.full_layout(layout)
         with self.lock:
             mujoco.mj_resetData(m, d)
-            home = np.array(self.sim.home_q_rad)
+            home = self.home_q_rad
             for i in self._idx.values():
                 d.qpos[i.arm_qpos] = np.clip(home, i.arm_range[:, 0], i.arm_range[:, 1])
                 d.ctrl[i.arm_ctrl] = d.qpos[i.arm_qpos]
@@ -295,9 +302,6 @@ class MujocoSim(Driver):
         if self.model is None or self.data is None:
             raise DriverError("simulation not connected")
         return self.model, self.data
-
-
-_ACTIVE_IN_FULL = np.array([HAND_JOINT_NAMES.index(n) for n in HAND_ACTIVE_JOINT_NAMES])
 
 
 @register("mujoco")
