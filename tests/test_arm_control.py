@@ -124,7 +124,7 @@ def assert_safe(ctl: ArmController, q_prev: np.ndarray, q: np.ndarray, q_other: 
     assert np.all(np.isfinite(q))
     assert np.all(q >= ctl.models.fine.model.q_min_rad) and np.all(q <= ctl.models.fine.model.q_max_rad)
     # (inside the robot-driver's v_max by the planning share: commands arrive with jitter)
-    assert np.all(np.abs(q - q_prev) <= s.plan_speed_fraction * np.asarray(s.v_max_rad_s) * DT + 1e-12)
+    assert np.all(np.abs(q - q_prev) <= s.plan_speed_fraction * ctl.v_max * DT + 1e-12)
     other_fine, _ = ctl.other_spheres(q_other)
     c, _ = ctl.checks(q, other_fine)
     assert c.self_m >= s.margin_m, c
@@ -277,7 +277,7 @@ def test_startup_phase_moves_at_reduced_speed(arms) -> None:  # type: ignore[no-
     slow = arms["left"].step(Q_HOME, T, dt_s=DT, startup=True).q_rad
     fast = arms["left"].step(Q_HOME, T, dt_s=DT, startup=False).q_rad
     sf = arms["left"].config.safety
-    v = sf.plan_speed_fraction * np.asarray(sf.v_max_rad_s)
+    v = sf.plan_speed_fraction * arms["left"].v_max
     assert np.all(np.abs(slow - Q_HOME) <= v * DT / 3 + 1e-12)
     assert np.abs(fast - Q_HOME).max() > np.abs(slow - Q_HOME).max() * 1.5
 

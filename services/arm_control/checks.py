@@ -26,7 +26,7 @@ import numpy as np
 from bunny.compiled import BuildError, CFunction, compile_c_file, compile_cached, default_cache_dir
 from bunny.robots.clearance import box_sdf
 
-from .objective import FLOOR_Z, HAND_BODY, OBSTACLE_BOXES, hash_model
+from .objective import FLOOR_Z, OBSTACLE_BOXES, hash_model
 
 if TYPE_CHECKING:
     from .controller import ArmModels
@@ -47,14 +47,14 @@ class Measurement:
     env_m: float
     hand_m: float  # between the two hands (spheres on the hand body); inf without another arm
     active: int  # pairs within activation of a cost hinge (hand-to-hand pairs have none)
-    J: np.ndarray  # (6, 7) world-aligned geometric Jacobian at the ee
+    J: np.ndarray  # (6, joints) world-aligned geometric Jacobian at the ee
     T_world_ee: np.ndarray  # (4, 4)
 
 
 def _hand_pairs(models: ArmModels) -> np.ndarray:
     """(moving fine spheres, fine spheres of the other arm): True where both are on the hand
     (both arms' sphere lists have the same layout)."""
-    hand = np.array([s.body == HAND_BODY for s in models.fine.model.spheres])
+    hand = np.array([s.body == models.fine.model.hand_body for s in models.fine.model.spheres])
     return hand[models.moving_fine][:, None] & hand[None, :]
 
 

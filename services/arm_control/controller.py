@@ -22,11 +22,12 @@ import numpy as np
 
 from bunny.frames import rotation_angle, slerp
 from bunny.messages import Side
-from bunny.robots.description import FIXED_HEIGHT_LINKS
+from bunny.robots.robotfile import load_robot
 from bunny.robots.spheres import STRUCTURAL_PAIR_M
+from bunny.service import DEFAULT_ROBOT
 
 from .checks import Measure
-from .config import ArmControlConfig, SolverConfig, Terms
+from .config import XARM7_V_MAX, ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
     ArmKinematics,
     ArmModel,
@@ -68,29 +69,31 @@ class ArmModels:
 
 
 @functools.cache
-def arm_models(side: Side) -> ArmModels:
-    """Kinematics and sphere sets of one arm (built once per process, ~1 s)."""
-    fine0 = ArmKinematics(load_arm_model(side))
+def arm_models(side: Side, robot: str = DEFAULT_ROBOT) -> ArmModels:
+    """Kinematics and sphere sets of one arm of a robot (built once per process, ~1 s)."""
+    fine0 = ArmKinematics(load_arm_model(side, robot=load_robot(robot)))
     fine = ArmKinematics(prune_structural_pairs(fine0, never_apart_m=STRUCTURAL_PAIR_M))
     c0 = _SharedKinematics(fine, coarse_model(fine.model))
     coarse = _SharedKinematics(fine, prune_structural_pairs(
         c0, never_apart_m=STRUCTURAL_PAIR_M, never_close_m=COARSE_NEVER_CLOSE_M))
-    mf = np.array([i for i, s in enumerate(fine.model.spheres) if s.link not in FIXED_HEIGHT_LINKS])
-    mc = np.array([i for i, s in enumerate(coarse.model.spheres) if s.link not in FIXED_HEIGHT_LINKS])
+    fixed_height = fine.model.fixed_height_links
+    mf = np.array([i for i, s in enumerate(fine.model.spheres) if s.link not in fixed_height])
+    mc = np.array([i for i, s in enumerate(coarse.model.spheres) if s.link not in fixed_height])
     return ArmModels(side, fine, coarse, mf, mc)
 
 
 _SOLVERS: dict[tuple, NlpSolver] = {}
 
 
-def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolver, ProblemSpec]:
+def get_solver(side: Side, terms: Terms, solver: SolverConfig,
+               robot: str = DEFAULT_ROBOT) -> tuple[NlpSolver, ProblemSpec]:
     """The solver of this structure, built once per process (and compiled once per machine)."""
-    models = arm_models(side)
-    other = arm_models("right" if side == "left" else "left")
+    models = arm_models(side, robot)
+    other = arm_models("right" if side == "left" else "left", robot)
     spec = ProblemSpec(side, terms.collision, terms.environment, terms.singularity, terms.ik_form,
                        terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0)
     opts: dict[str, Any] = {"kind": solver.kind, "max_iter": solver.max_iter, "tol": solver.tol}
-    key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen, solver.cache_dir)
+    key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen, solver.cache_dir, robot)
     # what the compiled library depends on (CODEGEN_VERSION: the objective's form and parameters)
     # (IPOPT's own options are runtime settings: its compiled callbacks depend on the problem only)
     extra: dict[str, Any] = ({**opts, "objective": CODEGEN_VERSION} if solver.kind == "gauss_newton"
@@ -107,11 +110,11 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig) -> tuple[NlpSolve
 
 
 @functools.cache
-def get_measure(side: Side, codegen: bool, cache_dir: str | None) -> Measure:
+def get_measure(side: Side, codegen: bool, cache_dir: str | None, robot: str = DEFAULT_ROBOT) -> Measure:
     """The safety filter's compiled measurements of one arm, built once per process."""
     from pathlib import Path
 
-    return Measure.build(arm_models(side), codegen=codegen, cache_dir=Path(cache_dir) if cache_dir else None)
+    return Measure.build(arm_models(side, robot), codegen=codegen, cache_dir=Path(cache_dir) if cache_dir else None)
 
 
 @dataclass(frozen=True)
@@ -149,18 +152,22 @@ class ArmController:
     def __init__(self, side: Side, config: ArmControlConfig) -> None:
         self.side = side
         self.config = config
-        self.models = arm_models(side)
+        self.models = arm_models(side, config.robot)
         self.dls = config.solver.kind == "dls"
         if not self.dls:
-            self.solver, self.spec = get_solver(side, config.terms, config.solver)
+            self.solver, self.spec = get_solver(side, config.terms, config.solver, config.robot)
         m = self.models.fine.model
         s = config.safety
         self.q_lo = m.q_min_rad + s.limit_inset_rad
         self.q_hi = m.q_max_rad - s.limit_inset_rad
-        self.v_max = np.asarray(s.v_max_rad_s, float)
+        self.v_max = np.asarray(s.v_max_rad_s if s.v_max_rad_s is not None else
+                                (XARM7_V_MAX if config.robot == DEFAULT_ROBOT else m.v_limit_rad_s), float)
+        if self.v_max.shape != (m.n_joints,):
+            raise ValueError(f"safety.v_max_rad_s has {len(self.v_max)} values for the {m.n_joints} arm joints")
         sc = config.solver
-        self.measure = get_measure(side, sc.codegen, sc.cache_dir)
-        self._other_measure = get_measure("right" if side == "left" else "left", sc.codegen, sc.cache_dir)
+        self.measure = get_measure(side, sc.codegen, sc.cache_dir, config.robot)
+        self._other_measure = get_measure("right" if side == "left" else "left", sc.codegen, sc.cache_dir,
+                                          config.robot)
         self._act_m, self._act_env_m = s.margin_m + s.activation_m, s.env_margin_m + s.env_activation_m
         self._act_hand_m = s.margin_m + s.hand_activation_m
 
@@ -211,8 +218,9 @@ class ArmController:
     def step(self, q_prev: np.ndarray, T_world_target: np.ndarray, *, dt_s: float,
              q_other: np.ndarray | None = None, startup: bool = False) -> ArmStep:
         q_prev = np.asarray(q_prev, float)
-        if q_prev.shape != (7,) or not np.all(np.isfinite(q_prev)):
-            raise ValueError(f"q_prev must be 7 finite numbers, got {q_prev!r}")
+        n = self.models.fine.model.n_joints
+        if q_prev.shape != (n,) or not np.all(np.isfinite(q_prev)):
+            raise ValueError(f"q_prev must be {n} finite numbers, got {q_prev!r}")
         T = np.asarray(T_world_target, float)
         other_fine, other_coarse = self.other_spheres(q_other)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):

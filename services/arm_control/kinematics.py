@@ -18,7 +18,8 @@ The hand's finger joints are not arm-control's to move: finger spheres are taken
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -27,6 +28,8 @@ import pinocchio as pin
 from bunny.messages import Side
 from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, load_pinocchio, load_spheres
 from bunny.robots import R_HANDBASE_EE as _R_HANDBASE_EE
+from bunny.robots.description import FIXED_HEIGHT_LINKS
+from bunny.robots.robotfile import Pose, Robot
 from bunny.robots.spheres import moving_body_parents, pairs_by_link
 
 #: Hand base frame -> operator-wrist-aligned ee frame (the common library's convention).
@@ -58,6 +61,20 @@ class ArmModel:
     T_j7_ee: np.ndarray  # (4, 4): ee frame in the joint7 frame
     spheres: tuple[ArmSphere, ...]
     self_pairs: tuple[tuple[int, int], ...]  # sphere index pairs checked within this arm
+    #: Each joint's axis in its own frame (empty: every one about z, as the xArm7's).
+    axes: tuple[tuple[float, float, float], ...] = ()
+    #: Links that only turn about the vertical on the pedestal: left out of the world and other-arm checks.
+    fixed_height_links: tuple[str, ...] = FIXED_HEIGHT_LINKS
+    hand_body: str = "link7"  # the moving body that carries the hand (its spheres ride on the last joint)
+    wrist_body: str = "link6"  # its parent
+    #: link -> (its moving body, the parent moving body or None): the adjacency rule's tree.
+    body_tree: Mapping[str, tuple[str, str | None]] = field(default_factory=lambda: moving_body_parents("arm_hand"))
+    #: Coarse spheres per moving body for the optimiser (None: :data:`DEFAULT_COARSE_SPHERES`, the xArm7's).
+    coarse_per_body: Mapping[str, int] | None = None
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
 
 
 def _se3(M: pin.SE3) -> np.ndarray:
@@ -66,13 +83,94 @@ def _se3(M: pin.SE3) -> np.ndarray:
     return T
 
 
-def load_arm_model(side: Side, *, finger_stride: int = 2, finger_inflate_m: float = 0.005,
+_JOINT_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+
+
+def _axis(model: pin.Model, jid: int, name: str) -> tuple[float, float, float]:
+    kind = model.joints[jid].shortname()
+    if kind in _JOINT_AXES:
+        return _JOINT_AXES[kind]
+    if kind == "JointModelRevoluteUnaligned":
+        a = model.joints[jid].extract().axis
+        return (float(a[0]), float(a[1]), float(a[2]))
+    raise ValueError(f"arm joint {name} is a {kind}: arm-control moves revolute joints only")
+
+
+def robot_arm_model(robot: Robot, side: Side) -> ArmModel:
+    """The arm (+ rigid hand envelope) of ``side`` of a robot file: the chain from its arm URDF (any
+    joint axis, 6 or 7 joints), the ee frame from the flange, mount and the hand's operator frame, the
+    collision spheres fitted to both URDFs (:mod:`bunny.robots.spheregen`, cached), the hand's rigid
+    on the flange at its open pose, and the adjacency rule from the URDF's tree."""
+    from bunny.robots.spheregen import FitSettings, fit_part_cached
+
+    arm, hand, spec = robot.arm[side], robot.hands[side], robot.spec
+    flange_link = spec.arm.flange_link
+    model = pin.buildModelFromXML(arm.urdf.text)
+    jids = [model.getJointId(n) for n in arm.joint_names]
+    for k, jid in enumerate(jids):
+        if model.parents[jid] != (0 if k == 0 else jids[k - 1]):
+            raise ValueError(f"{arm.joint_names[k]} is not a child of the previous arm joint")
+    axes = tuple(_axis(model, j, n) for j, n in zip(jids, arm.joint_names, strict=True))
+    M = tuple(_se3(model.jointPlacements[j]) for j in jids)
+    flange = model.frames[model.getFrameId(flange_link)]
+    if flange.parentJoint != jids[-1]:
+        raise ValueError(f"the flange {flange_link} does not hang on the last arm joint")
+    T_last_base = _se3(flange.placement) @ spec.mount[side].matrix()
+    T_base_ee = Pose(rpy_rad=spec.hands[side].operator_frame_rpy_rad).matrix()
+    tree = arm.urdf.moving_bodies(arm.base_link)
+    hand_body = tree[flange_link][0]
+    wrist_body = tree[hand_body][1] or hand_body
+    settings = FitSettings(margin_m=spec.spheres.margin_m, max_per_link=spec.spheres.max_per_link)
+    joint_of = {0: 0, **{jid: k + 1 for k, jid in enumerate(jids)}}
+    spheres: list[ArmSphere] = []
+    for s in fit_part_cached(arm, settings)[0]:
+        if s.link not in tree:
+            continue  # off the chain (its problems are bunny robots check's)
+        frame = model.frames[model.getFrameId(s.link)]
+        c = _se3(frame.placement) @ np.r_[s.center_m, 1.0]
+        spheres.append(ArmSphere(s.link, joint_of[frame.parentJoint], c[:3], s.radius_m, tree[s.link][0]))
+    # The hand at its open pose (joints at 0, inside their limits), rigid on the last joint.
+    hmodel = pin.buildModelFromXML(hand.urdf.text)
+    hdata = hmodel.createData()
+    pin.framesForwardKinematics(hmodel, hdata, np.clip(pin.neutral(hmodel), hmodel.lowerPositionLimit,
+                                                       hmodel.upperPositionLimit))
+    T_last_root = T_last_base @ np.linalg.inv(hdata.oMf[hmodel.getFrameId(hand.base_link)].homogeneous)
+    for s in fit_part_cached(hand, settings)[0]:
+        c = T_last_root @ hdata.oMf[hmodel.getFrameId(s.link)].homogeneous @ np.r_[s.center_m, 1.0]
+        spheres.append(ArmSphere(s.link, len(jids), c[:3], s.radius_m, hand_body))
+    # The placement puts the arm's base link in the world; Pinocchio's universe is the URDF's root.
+    base_frame = model.frames[model.getFrameId(arm.base_link)]
+    if base_frame.parentJoint != 0:
+        raise ValueError(f"the arm's base link {arm.base_link} moves (a joint above it)")
+    T_world_base = spec.placement[side].matrix() @ np.linalg.inv(_se3(base_frame.placement))
+    # Bodies that only turn about the vertical: the base's, and the first joint's when its axis is vertical.
+    fixed = [link for link, (body, _) in tree.items() if body == arm.base_link]
+    first_axis_world = T_world_base[:3, :3] @ M[0][:3, :3] @ np.array(axes[0])
+    if abs(first_axis_world[2]) > 1 - 1e-6:
+        first_body = tree[arm.urdf.joint(arm.joint_names[0]).child][0]
+        fixed += [link for link, (body, _) in tree.items() if body == first_body]
+    body_tree = {**tree, **{link: tree[hand_body] for link in hand.urdf.links}}
+    pairs = pairs_by_link([s.body for s in spheres], body_tree)
+    q_min, q_max = arm.lower_rad, arm.upper_rad
+    v_lim = np.array([j.velocity_rad_s for j in arm.joints])
+    return ArmModel(side, arm.joint_names, q_min, q_max, v_lim, M, T_world_base, T_last_base @ T_base_ee,
+                    tuple(spheres), tuple(pairs), axes=axes, fixed_height_links=tuple(fixed), hand_body=hand_body,
+                    wrist_body=wrist_body, body_tree=body_tree,
+                    coarse_per_body={b: COARSE_HAND_SPHERES if b == hand_body else COARSE_LINK_SPHERES
+                                     for b in {s.body for s in spheres}})
+
+
+def load_arm_model(side: Side, *, robot: Robot | None = None, finger_stride: int = 2, finger_inflate_m: float = 0.005,
                    palm_spheres: bool = True, finger_spheres: bool = True) -> ArmModel:
-    """The arm (+ rigid hand envelope) of ``side``, joints mapped by name from Pinocchio.
+    """The arm (+ rigid hand envelope) of ``side``, joints mapped by name from Pinocchio: the
+    project's xArm7 + Ability (``robot`` None, or builtin arm and hands: the hand-placed spheres),
+    else :func:`robot_arm_model`.
 
     ``finger_stride``: keep every n-th finger sphere (plus the tip), inflated by ``finger_inflate_m``
     so the kept ones still cover the finger capsule.
     """
+    if robot is not None and not _is_project_robot(robot):
+        return robot_arm_model(robot, side)
     model = load_pinocchio("arm_hand", side)
     data = model.createData()
     jids = [model.getJointId(n) for n in ARM_JOINT_NAMES]
@@ -138,6 +236,23 @@ def load_arm_model(side: Side, *, finger_stride: int = 2, finger_inflate_m: floa
                     tuple(spheres), tuple(pairs))
 
 
+def _is_project_robot(robot: Robot) -> bool:
+    """Builtin arm and hands, mounted and placed as the generated models are: the hand-placed spheres apply."""
+    from bunny.robots.description import HAND_MOUNT_POSE
+
+    parts_builtin = robot.arm["right"].urdf_path is None and all(h.urdf_path is None for h in robot.hands.values())
+    return parts_builtin and all(
+        np.allclose(robot.spec.mount[s].matrix()[:3, 3], HAND_MOUNT_POSE.pos_m)
+        and np.allclose(robot.spec.mount[s].matrix()[:3, :3], np.eye(3))
+        and np.allclose(robot.spec.placement[s].matrix(), _placement(s)) for s in ("left", "right"))
+
+
+def _placement(side: Side) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = BIMANUAL_BASE_POS_M[side]
+    return T
+
+
 def _rz(q: ca.SX) -> ca.SX:
     c, s = ca.cos(q), ca.sin(q)
     R = ca.SX.eye(3)
@@ -145,31 +260,42 @@ def _rz(q: ca.SX) -> ca.SX:
     return R
 
 
+def _rotation(axis: tuple[float, float, float], q: ca.SX) -> ca.SX:
+    """Rotation by ``q`` about a unit ``axis`` (Rodrigues); about z exactly :func:`_rz`."""
+    if axis == (0.0, 0.0, 1.0):
+        return _rz(q)
+    K = ca.skew(ca.DM(axis))
+    return ca.DM.eye(3) + ca.sin(q) * K + (1 - ca.cos(q)) * (K @ K)
+
+
 class ArmKinematics:
-    """CasADi expressions and functions of one arm; ``q`` is (7,) in ``ARM_JOINT_NAMES`` order."""
+    """CasADi expressions and functions of one arm; ``q`` is (n,) in the model's joint order."""
 
     def __init__(self, model: ArmModel) -> None:
         self.model = model
-        q = ca.SX.sym("q", 7)
+        n = model.n_joints
+        axes = model.axes or ((0.0, 0.0, 1.0),) * n
+        q = ca.SX.sym("q", n)
         self.q_sym = q
         R_w, p_w = ca.SX(model.T_world_base[:3, :3]), ca.SX(model.T_world_base[:3, 3])
         # joint frames in the world, index 0 = base, k = after joint k
         self._frames: list[tuple[ca.SX, ca.SX]] = [(R_w, p_w)]
-        for k in range(7):
+        for k in range(n):
             Mk = model.M_parent_joint[k]
             R = R_w @ ca.SX(Mk[:3, :3])
             p_w = p_w + R_w @ ca.SX(Mk[:3, 3])
-            R_w = R @ _rz(q[k])
+            R_w = R @ _rotation(axes[k], q[k])
             self._frames.append((R_w, p_w))
-        R7, p7 = self._frames[7]
-        self.R_ee = R7 @ ca.SX(model.T_j7_ee[:3, :3])
-        self.p_ee = p7 + R7 @ ca.SX(model.T_j7_ee[:3, 3])
-        # Geometric Jacobian at the ee origin, world-aligned: rows (v, ω), column k: (z_k × (p_ee - p_k), z_k).
+        R_last, p_last = self._frames[n]
+        self.R_ee = R_last @ ca.SX(model.T_j7_ee[:3, :3])
+        self.p_ee = p_last + R_last @ ca.SX(model.T_j7_ee[:3, 3])
+        # Geometric Jacobian at the ee origin, world-aligned: rows (v, ω), column k: (a_k × (p_ee - p_k), a_k)
+        # with a_k joint k's axis in the world.
         cols = []
-        for k in range(1, 8):
+        for k in range(1, n + 1):
             Rk, pk = self._frames[k]
-            z = Rk[:, 2]
-            cols.append(ca.vertcat(ca.cross(z, self.p_ee - pk), z))
+            a = Rk[:, 2] if axes[k - 1] == (0.0, 0.0, 1.0) else Rk @ ca.DM(axes[k - 1])
+            cols.append(ca.vertcat(ca.cross(a, self.p_ee - pk), a))
         self.J = ca.horzcat(*cols)
         self.sphere_centers = self.spheres_expr(q)  # (3, n)
         self.fk = ca.Function("fk", [q], [self.p_ee, self.R_ee], ["q"], ["p_ee", "R_ee"])
@@ -202,7 +328,7 @@ class ArmKinematics:
 
 
 def sigma_min(J: np.ndarray) -> float:
-    """Smallest singular value of a (6, 7) Jacobian."""
+    """Smallest singular value of a (6, n) Jacobian."""
     return float(np.linalg.svd(J, compute_uv=False)[-1])
 
 
@@ -240,16 +366,18 @@ def enclosing_clusters(centers: np.ndarray, radii: np.ndarray, k: int) -> tuple[
     return np.array(out_c), np.array(out_r)
 
 
+#: Coarse spheres per moving body of a robot file's arm (its hand counts as its flange's body).
+COARSE_LINK_SPHERES, COARSE_HAND_SPHERES = 3, 8
 #: Coarse spheres per moving body for the optimiser (the hand and its fingers count as link7).
 DEFAULT_COARSE_SPHERES: dict[str, int] = {
     "link_base": 2, "link1": 3, "link2": 2, "link3": 2, "link4": 3, "link5": 2, "link6": 2, "link7": 5,
 }
 
 
-def coarse_model(model: ArmModel, per_body: dict[str, int] | None = None) -> ArmModel:
+def coarse_model(model: ArmModel, per_body: Mapping[str, int] | None = None) -> ArmModel:
     """The same arm with each moving body's spheres replaced by a few enclosing ones."""
-    per_body = per_body or DEFAULT_COARSE_SPHERES
-    tree = moving_body_parents("arm_hand")
+    per_body = per_body or model.coarse_per_body or DEFAULT_COARSE_SPHERES
+    tree = model.body_tree
     spheres: list[ArmSphere] = []
     bodies: dict[str, list[ArmSphere]] = {}
     for s in model.spheres:
@@ -261,20 +389,19 @@ def coarse_model(model: ArmModel, per_body: dict[str, int] | None = None) -> Arm
         k = per_body.get(body, len(items))
         c, r = enclosing_clusters(np.array([s.center_m for s in items]), np.array([s.radius_m for s in items]), k)
         spheres += [ArmSphere(body, items[0].joint, ci, float(ri), body) for ci, ri in zip(c, r, strict=True)]
-    pairs = pairs_by_link([s.body for s in spheres], tree)
-    return ArmModel(model.side, model.joint_names, model.q_min_rad, model.q_max_rad, model.v_limit_rad_s,
-                    model.M_parent_joint, model.T_world_base, model.T_j7_ee, tuple(spheres), tuple(pairs))
+    pairs = pairs_by_link([s.body for s in spheres], dict(tree))
+    return replace(model, spheres=tuple(spheres), self_pairs=tuple(pairs))
 
 
 def sample_configurations(model: ArmModel, n: int = 3000, seed: int = 7) -> np.ndarray:
-    """(n, 7) deterministic joint samples within the limits (continuous joints within ±π)."""
+    """(n, joints) deterministic joint samples within the limits (continuous joints within ±π)."""
     rng = np.random.default_rng(seed)
     lo, hi = np.maximum(model.q_min_rad, -np.pi), np.minimum(model.q_max_rad, np.pi)
-    return rng.uniform(lo, hi, (n, 7))
+    return rng.uniform(lo, hi, (n, model.n_joints))
 
 
 def pair_distance_range(kin: ArmKinematics, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Min and max surface distance [m] of every self pair over the configurations ``Q`` (n, 7)."""
+    """Min and max surface distance [m] of every self pair over the configurations ``Q`` (n, joints)."""
     pairs = np.asarray(kin.model.self_pairs, dtype=np.int64).reshape(-1, 2)
     C = np.asarray(kin.spheres.map(len(Q))(Q.T)).reshape(3, len(Q), -1)
     r = kin.radii_m
@@ -293,6 +420,4 @@ def prune_structural_pairs(kin: ArmKinematics, *, never_apart_m: float, never_cl
     if never_close_m is not None:
         keep &= dmin <= never_close_m
     m = kin.model
-    pairs = tuple(p for p, k in zip(m.self_pairs, keep, strict=True) if k)
-    return ArmModel(m.side, m.joint_names, m.q_min_rad, m.q_max_rad, m.v_limit_rad_s, m.M_parent_joint,
-                    m.T_world_base, m.T_j7_ee, m.spheres, pairs)
+    return replace(m, self_pairs=tuple(p for p, k in zip(m.self_pairs, keep, strict=True) if k))

@@ -14,7 +14,7 @@ The default forms are sums of squared residuals ``L = Σ r_k(q)²`` so a Gauss-N
   ``d_act_hand``, and the two hands have no hinge (the safety filter keeps their fine spheres
   ``hand_margin_m`` apart).
 - environment: ``r_j = √w_env max(0, d_act_env − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor
-  (the fine spheres of the hand and the wrist, ``NEAR_TABLE_BODIES``; the coarse ones elsewhere).
+  (the fine spheres of the hand and the wrist, :func:`near_table_bodies`; the coarse ones elsewhere).
 - singularity: ``r = √w_sin · a · max(0, 1 − m(q)/λ)``, ``m = √det(JJᵀ)``; ``a`` ∈ {0, 1} is set per
   solve from σ_min(J(q_prev)) < s_low (the paper's trigger).
 
@@ -32,7 +32,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bunny.robots.description import FIXED_HEIGHT_LINKS, FLOOR_Z_M, PEDESTAL_GEOM, TABLE_GEOM
+from bunny.robots.description import FLOOR_Z_M, PEDESTAL_GEOM, TABLE_GEOM
 
 from .kinematics import ArmKinematics, ArmModel
 
@@ -42,14 +42,17 @@ OBSTACLE_BOXES: tuple[tuple[tuple[float, float, float], tuple[float, float, floa
     (PEDESTAL_GEOM.center_m, PEDESTAL_GEOM.half_size_m),
 )
 FLOOR_Z = FLOOR_Z_M
-#: The moving body that carries the hand (its spheres ride on joint 7).
-HAND_BODY = "link7"
-#: Bodies that work at the table (the hand, and the wrist above it in a side grasp): their fine
-#: spheres enter the environment term. Link 6's coarse sphere (7 cm) reached the table's hinge
-#: 15 mm before its fine ones (31 mm): it held the hand a centimetre or more above a cup's grasp.
-NEAR_TABLE_BODIES = (HAND_BODY, "link6")
 
-#: Names of the scalar parameters, in order, after q_prev (7), p_t (3), R_t (9, column-major).
+
+def near_table_bodies(model: ArmModel) -> tuple[str, str]:
+    """Bodies that work at the table: the hand's, and the wrist's above it in a side grasp. Their
+    fine spheres enter the environment term: the xArm7's link 6 coarse sphere (7 cm) reached the
+    table's hinge 15 mm before its fine ones (31 mm) and held the hand a centimetre or more above
+    a cup's grasp."""
+    return (model.hand_body, model.wrist_body)
+
+
+#: Names of the scalar parameters, in order, after q_prev (joints), p_t (3), R_t (9, column-major).
 SCALAR_PARAMS = ("w_pos", "w_rot", "w_smooth", "w_col", "w_env", "w_sin", "sin_active",
                  "d_act_m", "d_act_env_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps",
                  "d_act_hand_m")
@@ -120,7 +123,7 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
     q = kin.q_sym
     if coarse.q_sym is not q:
         raise ValueError("kin and coarse must share the joint symbol")
-    q_prev = ca.SX.sym("q_prev", 7)
+    q_prev = ca.SX.sym("q_prev", kin.model.n_joints)
     p_t = ca.SX.sym("p_t", 3)
     R_t = ca.reshape(ca.SX.sym("R_t", 9), 3, 3)
     sc = {n: ca.SX.sym(n) for n in SCALAR_PARAMS}
@@ -145,11 +148,12 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
         for i, j in coarse.model.self_pairs:
             dists.append(ca.norm_2(C[:, i] - C[:, j]) - rad[i] - rad[j])
         spheres = coarse.model.spheres
-        moving = [i for i, s in enumerate(spheres) if s.link not in FIXED_HEIGHT_LINKS]
+        fixed_height, hand_body = coarse.model.fixed_height_links, coarse.model.hand_body
+        moving = [i for i, s in enumerate(spheres) if s.link not in fixed_height]
         hinge = spec.collision_form == "hinge"  # (the paper's form keeps every pair, as the paper has it)
         for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
             for j in range(spec.n_other):  # (both arms' sphere lists have the same layout)
-                hands = (spheres[i].body == HAND_BODY) + (spheres[j].body == HAND_BODY)
+                hands = (spheres[i].body == hand_body) + (spheres[j].body == hand_body)
                 if hinge and hands == 2:
                     continue  # hand to hand: the filter's fine check
                 d_ij = ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j]
@@ -165,10 +169,11 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
         # The hand works at the table: its and the wrist's coarse enclosing spheres (up to 7 cm) would
         # hold it centimetres above it, so those bodies use the fine spheres the safety check uses.
         envs = []
-        for kinematics, use in ((coarse, lambda s: s.body not in NEAR_TABLE_BODIES),
-                                (kin, lambda s: s.body in NEAR_TABLE_BODIES)):
+        near_table = near_table_bodies(kin.model)
+        for kinematics, use in ((coarse, lambda s: s.body not in near_table),
+                                (kin, lambda s: s.body in near_table)):
             for i, s in enumerate(kinematics.model.spheres):
-                if s.link in FIXED_HEIGHT_LINKS or not use(s):
+                if s.link in kin.model.fixed_height_links or not use(s):
                     continue
                 c, r_i = kinematics.sphere_centers[:, i], kinematics.radii_m[i]
                 for center, half in OBSTACLE_BOXES:

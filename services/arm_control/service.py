@@ -32,10 +32,11 @@ OTHER: dict[Side, Side] = {"left": "right", "right": "left"}
 
 
 class ArmControl(Service[ArmControlConfig]):
-    """Operator wrist poses -> joint commands for both xArm7 arms (IK + collision + singularity)."""
+    """Operator wrist poses -> joint commands for both arms of the robot file (IK + collision + singularity)."""
 
     name = "arm-control"
     config_model = ArmControlConfig
+    reads_robot_file = True
 
     def start(self) -> None:
         cfg = self.config

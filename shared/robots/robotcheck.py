@@ -14,10 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,7 +25,7 @@ from bunny.messages import SIDES, Side
 from bunny.workcell import TASK_AREA_M
 
 from .robotfile import Part, Robot, RobotFileError, load_robot, shipped_robots
-from .spheregen import FitSettings, SphereFitError, fit_urdf_cached
+from .spheregen import FitSettings, SphereFitError, fit_part_cached
 
 #: How far the IK may end from a grid point and still count it reached.
 REACH_TOLERANCE_M = 0.01
@@ -210,12 +208,8 @@ def open_hand_ratio(robot: Robot, side: Side) -> float:
     return float(np.mean(ratios))
 
 
-def _spheres(part: Part, label: str, settings: FitSettings, folder: Path) -> SphereSummary:
-    urdf = part.urdf_path
-    if urdf is None:  # a builtin model: its generated URDF, on disk for the fitter
-        urdf = folder / f"{label.replace(' ', '_')}.urdf"
-        urdf.write_text(part.urdf.text)
-    spheres, fits, cached = fit_urdf_cached(urdf, settings)
+def _spheres(part: Part, label: str, settings: FitSettings) -> SphereSummary:
+    spheres, fits, cached = fit_part_cached(part, settings)
     return SphereSummary(label, len(spheres), len(fits), sum(f.covered for f in fits),
                          max((f.worst_gap_m for f in fits), default=0.0), cached)
 
@@ -237,13 +231,12 @@ def check(robot: Robot, spheres: bool = True, reach: bool = True) -> CheckReport
         out.parts[f"hand {side}"] = table
     if spheres:
         settings = FitSettings(margin_m=spec.spheres.margin_m, max_per_link=spec.spheres.max_per_link)
-        with tempfile.TemporaryDirectory() as tmp:
-            parts = [("arm", robot.arm["right"])] + [(f"hand {s}", robot.hands[s]) for s in SIDES]
-            for label, part in parts:
-                try:
-                    out.spheres.append(_spheres(part, label, settings, Path(tmp)))
-                except SphereFitError as exc:
-                    out.warnings.append(f"{label}: no collision spheres: {exc}")
+        parts = [("arm", robot.arm["right"])] + [(f"hand {s}", robot.hands[s]) for s in SIDES]
+        for label, part in parts:
+            try:
+                out.spheres.append(_spheres(part, label, settings))
+            except SphereFitError as exc:
+                out.warnings.append(f"{label}: no collision spheres: {exc}")
     out.scene = scene_summary(robot)
     if not out.scene.stable or out.scene.home_drift_rad > 0.05:
         out.warnings.append("the simulated arms do not hold home (sim gains: raise damping, or kp for heavy links)")

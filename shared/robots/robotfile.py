@@ -279,6 +279,19 @@ class UrdfTables:
             link = j.parent
         return out[::-1]
 
+    def moving_bodies(self, root: str) -> dict[str, tuple[str, str | None]]:
+        """link -> (its moving body, the parent moving body or None) under ``root``: links welded by
+        fixed joints move as one body (the adjacency rule: a body and its parent are never checked)."""
+        out: dict[str, tuple[str, str | None]] = {root: (root, None)}
+        todo = [root]
+        while todo:
+            link = todo.pop()
+            for j in self.joints:
+                if j.parent == link and j.child not in out:
+                    out[j.child] = (j.child, out[link][0]) if j.movable else out[link]
+                    todo.append(j.child)
+        return out
+
     def below(self, base: str) -> set[str]:
         """Every link in the subtree of ``base``, itself included."""
         out, todo = {base}, [base]

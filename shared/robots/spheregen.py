@@ -34,6 +34,7 @@ import yaml
 
 from bunny.errors import BunnyError, InternalError
 
+from .robotfile import Part
 from .spheres import Sphere
 
 #: Bumped when the algorithm changes what it outputs (part of the cache key).
@@ -187,16 +188,19 @@ def _triangle_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 def _winding_number(V: np.ndarray, F: np.ndarray, x: np.ndarray, chunk: int = 64) -> np.ndarray:
     """Generalised winding number of a triangle mesh at points ``x`` (about 1 inside, 0 outside;
     robust to small holes and to either orientation of the whole mesh)."""
-    out = np.empty(len(x))
-    for i in range(0, len(x), chunk):
-        a = V[F[:, 0]][None] - x[i:i + chunk, None]
-        b = V[F[:, 1]][None] - x[i:i + chunk, None]
-        c = V[F[:, 2]][None] - x[i:i + chunk, None]
-        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (a, b, c))
+    out = np.zeros(len(x))
+    # Outside the mesh's bounding box the winding number of a closed mesh is 0: only the points
+    # within it are summed over the triangles (the fit's candidates mostly are not).
+    near = np.flatnonzero(np.all((x >= V.min(axis=0)) & (x <= V.max(axis=0)), axis=1))
+    A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    for i in range(0, len(near), chunk):
+        xi = x[near[i:i + chunk], None]
+        a, b, c = A[None] - xi, B[None] - xi, C[None] - xi
+        la, lb, lc = (np.sqrt(np.einsum("ijk,ijk->ij", v, v)) for v in (a, b, c))
         det = np.einsum("ijk,ijk->ij", a, np.cross(b, c))
         den = la * lb * lc + np.einsum("ijk,ijk->ij", a, b) * lc + np.einsum("ijk,ijk->ij", b, c) * la \
             + np.einsum("ijk,ijk->ij", c, a) * lb
-        out[i:i + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
+        out[near[i:i + chunk]] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
     return np.abs(out)
 
 
@@ -392,6 +396,24 @@ def fit_urdf_cached(urdf: Path, settings: FitSettings = FitSettings(),
     return spheres, fits, False
 
 
+def fit_part_cached(part: Part, settings: FitSettings = FitSettings(),
+                    cache_dir: Path | None = None) -> tuple[list[Sphere], list[LinkFit], bool]:
+    """:func:`fit_urdf_cached` of a robot file's arm or hand; a builtin model's generated URDF is
+    written to the cache folder first (named by its content), so the fitter reads a file."""
+    from bunny.compiled import default_cache_dir
+
+    urdf = part.urdf_path
+    if urdf is None:
+        folder = Path(cache_dir) if cache_dir is not None else default_cache_dir("spheres")
+        urdf = folder / f"builtin-{hashlib.sha256(part.urdf.text.encode()).hexdigest()[:16]}.urdf"
+        if not urdf.is_file():
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = urdf.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_text(part.urdf.text)
+            tmp.replace(urdf)
+    return fit_urdf_cached(urdf, settings, cache_dir)
+
+
 def spheres_yaml(spheres: list[Sphere], decimals: int = 4) -> dict[str, list[dict[str, Any]]]:
     """``{link: [{center_m, radius_m}]}``, the layout of ``spheres.yaml``'s sections."""
     out: dict[str, list[dict[str, Any]]] = {}
@@ -401,5 +423,5 @@ def spheres_yaml(spheres: list[Sphere], decimals: int = 4) -> dict[str, list[dic
     return out
 
 
-__all__ = ["FitSettings", "LinkFit", "SphereFitError", "collision_pieces", "content_key", "fit_link", "fit_urdf",
-           "fit_urdf_cached", "measure", "spheres_yaml"]
+__all__ = ["FitSettings", "LinkFit", "SphereFitError", "collision_pieces", "content_key", "fit_link",
+           "fit_part_cached", "fit_urdf", "fit_urdf_cached", "measure", "spheres_yaml"]
