@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from functools import cache
 from typing import Any
 
 import foxglove.messages as fm
@@ -38,6 +37,10 @@ from bunny.robots import (
     load_pinocchio,
     load_spheres,
 )
+from bunny.robots.robotfile import HandSpec, Robot, TouchSensor
+
+#: Hand links of a robot file's hand are ``{side}/hand_<link>`` (:mod:`bunny.robots.mjscene`'s prefix).
+HAND_PREFIX = "hand_"
 
 TF_TOPIC = "/tf"
 SPHERES_TOPIC = "/scene/collision_spheres"
@@ -72,25 +75,54 @@ def frame_id(side: Side, name: str) -> str:
 
 # --------------------------------------------------------------------------- kinematics
 class ArmHandKinematics:
-    """Forward kinematics of one arm + hand in the robot world, joints mapped by name."""
+    """Forward kinematics of one arm + hand in the robot world, joints mapped by name.
+
+    The project's robot (``robot`` None): the Pinocchio model of ``arm_hand``, frames ``{side}/<link>``.
+    A robot file's: its arm and hand URDFs, the hand at the mount on the flange, the arm at its
+    placement; arm links ``{side}/<link>``, hand links ``{side}/hand_<link>`` (an arm and a hand
+    URDF may share link names), as in the simulation's scene."""
 
     FRAMES = (*ARM_LINK_NAMES, *HAND_LINK_NAMES, *FSR_SITE_NAMES)
 
-    def __init__(self, side: Side) -> None:
+    def __init__(self, side: Side, robot: Robot | None = None) -> None:
         import pinocchio as pin
 
         self._pin = pin
         self.side = side
-        self.model = load_pinocchio("arm_hand", side)
-        self.data = self.model.createData()
-        self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in ARM_JOINT_NAMES])
-        self._hand_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in HAND_JOINT_NAMES])
-        self.frame_ids = {name: self.model.getFrameId(name) for name in self.FRAMES}
-        self.base_m = np.asarray(BIMANUAL_BASE_POS_M[side], dtype=float)
+        self.robot = robot if robot is not None and not _builtin(robot) else None
+        if self.robot is None:
+            self.model = load_pinocchio("arm_hand", side)
+            self.data = self.model.createData()
+            self.frames = self.FRAMES
+            self.sensor_frames: tuple[str, ...] = FSR_SITE_NAMES
+            self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in ARM_JOINT_NAMES])
+            self._hand_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in HAND_JOINT_NAMES])
+            self.frame_ids = {name: self.model.getFrameId(name) for name in self.FRAMES}
+            self.base_m = np.asarray(BIMANUAL_BASE_POS_M[side], dtype=float)
+            return
+        arm, hand, spec = self.robot.arm[side], self.robot.hands[side], self.robot.spec
+        self.arm_model, self.hand_model = pin.buildModelFromXML(arm.urdf.text), pin.buildModelFromXML(hand.urdf.text)
+        self.arm_data, self.hand_data = self.arm_model.createData(), self.hand_model.createData()
+        arm_links = [link for link in arm.urdf.links if link in arm.urdf.below(arm.base_link)]
+        hand_links = [link for link in hand.urdf.links if link in hand.urdf.below(hand.base_link)]
+        self._arm_frames = {link: self.arm_model.getFrameId(link) for link in arm_links}
+        self._hand_frames = {HAND_PREFIX + link: self.hand_model.getFrameId(link) for link in hand_links}
+        self.frames = (*self._arm_frames, *self._hand_frames)
+        self.sensor_frames = tuple(HAND_PREFIX + (t.link_name if t else f) for t, f in _sensor_links(spec.hands[side]))
+        self._arm_idx = np.array([self.arm_model.idx_qs[self.arm_model.getJointId(n)] for n in arm.joint_names])
+        self._hand_idx = np.array([self.hand_model.idx_qs[self.hand_model.getJointId(n)]
+                                   for n in hand.full_joint_names])
+        self._T_world_root = spec.placement[side].matrix()
+        self._flange = self.arm_model.getFrameId(arm.tip_link or "")
+        self._T_flange_base = spec.mount[side].matrix()
+        self._hand_base = self.hand_model.getFrameId(hand.base_link)
 
     def q(self, arm_q_rad: np.ndarray, hand_q_rad: np.ndarray | None) -> np.ndarray:
-        """Pinocchio configuration from the message orders (a hand vector that is not the 10
-        joints of ``HAND_JOINT_NAMES`` leaves the hand at zero)."""
+        """The configuration from the message orders (a hand vector of another length than the
+        hand's joints leaves the hand at zero)."""
+        if self.robot is not None:
+            return np.concatenate([arm_q_rad, hand_q_rad if hand_q_rad is not None and
+                                   len(hand_q_rad) == len(self._hand_idx) else np.zeros(len(self._hand_idx))])
         q = np.zeros(self.model.nq)
         q[self._arm_idx] = arm_q_rad
         if hand_q_rad is not None and len(hand_q_rad) == len(HAND_JOINT_NAMES):
@@ -99,16 +131,47 @@ class ArmHandKinematics:
 
     def poses(self, q: np.ndarray, names: tuple[str, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
         """World (position, rotation) of the named frames at configuration ``q``."""
-        self._pin.forwardKinematics(self.model, self.data, q)
-        self._pin.updateFramePlacements(self.model, self.data)
+        pin = self._pin
+        if self.robot is not None:
+            return [(T[:3, 3].copy(), T[:3, :3].copy()) for T in self._world_frames(q, names)]
+        pin.forwardKinematics(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
         out = []
         for name in names:
             M = self.data.oMf[self.frame_ids[name]]
             out.append((M.translation + self.base_m, M.rotation.copy()))
         return out
 
+    def _world_frames(self, q: np.ndarray, names: tuple[str, ...]) -> list[np.ndarray]:
+        pin = self._pin
+        n_arm = len(self._arm_idx)
+        qa, qh = pin.neutral(self.arm_model), pin.neutral(self.hand_model)
+        qa[self._arm_idx], qh[self._hand_idx] = q[:n_arm], q[n_arm:]
+        pin.framesForwardKinematics(self.arm_model, self.arm_data, qa)
+        pin.framesForwardKinematics(self.hand_model, self.hand_data, qh)
+        T_world_hand_root = (self._T_world_root @ self.arm_data.oMf[self._flange].homogeneous @ self._T_flange_base
+                             @ np.linalg.inv(self.hand_data.oMf[self._hand_base].homogeneous))
+        out = []
+        for name in names:
+            if name in self._arm_frames:
+                out.append(self._T_world_root @ self.arm_data.oMf[self._arm_frames[name]].homogeneous)
+            else:
+                out.append(T_world_hand_root @ self.hand_data.oMf[self._hand_frames[name]].homogeneous)
+        return out
+
     def positions(self, q: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
         return np.array([p for p, _ in self.poses(q, names)])
+
+
+def _builtin(robot: Robot) -> bool:
+    return robot.arm["right"].urdf_path is None and all(h.urdf_path is None for h in robot.hands.values())
+
+
+def _sensor_links(hand: HandSpec) -> list[tuple[TouchSensor | None, str]]:
+    """Each touch sensor (None: a fingertip standing in for one) and its link, in wire order."""
+    if hand.touch_sensors:
+        return [(t, t.link_name) for t in hand.touch_sensors]
+    return [(None, tip) for tip in hand.fingertips]
 
 
 def _quat(R: np.ndarray) -> fm.Quaternion:
@@ -150,16 +213,16 @@ _SIDE_COLOR = {"left": fm.Color(r=0.2, g=0.6, b=1.0, a=1.0), "right": fm.Color(r
 class FoxgloveConverter:
     """Turns bus messages into Foxglove messages (rate limited per source key)."""
 
-    def __init__(self, viz_rate_hz: float = 30.0) -> None:
+    def __init__(self, viz_rate_hz: float = 30.0, robot: Robot | None = None) -> None:
         self.min_period_ns = int(1e9 / viz_rate_hz)
+        self.robot = robot
         self._last_ns: dict[str, int] = {}
         self._spheres_ns: dict[Side, int] = {}
         self._kin: dict[Side, ArmHandKinematics] = {}
-        self._tf_frames = (*ARM_LINK_NAMES, *HAND_LINK_NAMES, *FSR_SITE_NAMES)
 
     def kinematics(self, side: Side) -> ArmHandKinematics:
         if side not in self._kin:
-            self._kin[side] = ArmHandKinematics(side)
+            self._kin[side] = ArmHandKinematics(side, self.robot)
         return self._kin[side]
 
     def _due(self, key: str, t_ns: int) -> bool:
@@ -192,23 +255,30 @@ class FoxgloveConverter:
         transforms = [fm.FrameTransform(timestamp=ts, parent_frame_id=WORLD,
                                         child_frame_id=frame_id(msg.side, name),
                                         translation=_vec(p), rotation=_quat(R))
-                      for name, (p, R) in zip(self._tf_frames, kin.poses(q, self._tf_frames), strict=True)]
+                      for name, (p, R) in zip(kin.frames, kin.poses(q, kin.frames), strict=True)]
         yield VizMessage(TF_TOPIC, fm.FrameTransforms, fm.FrameTransforms(transforms=transforms).encode())
         last = self._spheres_ns.get(msg.side)
         if last is None or not 0 <= msg.stamp_ns - last < SPHERES_PERIOD_NS:
             self._spheres_ns[msg.side] = msg.stamp_ns
-            yield VizMessage(SPHERES_TOPIC, fm.SceneUpdate, collision_spheres(msg.side, msg.stamp_ns).encode())
+            yield VizMessage(SPHERES_TOPIC, fm.SceneUpdate,
+                             collision_spheres(msg.side, msg.stamp_ns, self.robot).encode())
 
     def _tactile(self, msg: TactileFrame) -> VizMessage:
         counts = msg.fsr_counts.astype(float)
+        kin = self.kinematics(msg.side)
+        sensors = [] if kin.robot is None else _sensor_links(kin.robot.spec.hands[msg.side])
+        offsets = ([np.zeros(3)] * len(kin.sensor_frames) if kin.robot is None else
+                   [np.asarray(t.xyz_m) if t else np.zeros(3) for t, _ in sensors])
         entities = []
-        for name, c in zip(FSR_SITE_NAMES, counts, strict=True):
+        if len(counts) != len(kin.sensor_frames):
+            return VizMessage(TACTILE_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=[]).encode())
+        for k, (name, c) in enumerate(zip(kin.sensor_frames, counts, strict=True)):
             level = min(1.0, c / 1000.0)
             size = 0.004 + 0.008 * level
             entities.append(fm.SceneEntity(
                 timestamp=stamp(msg.stamp_ns), frame_id=frame_id(msg.side, name),
-                id=f"{msg.side}/{name}", frame_locked=True, lifetime=fm.Duration(sec=1, nsec=0),
-                spheres=[fm.SpherePrimitive(pose=_pose(np.zeros(3)), size=_vec(np.full(3, size)),
+                id=f"{msg.side}/{name}/{k}", frame_locked=True, lifetime=fm.Duration(sec=1, nsec=0),
+                spheres=[fm.SpherePrimitive(pose=_pose(offsets[k]), size=_vec(np.full(3, size)),
                                             color=fm.Color(r=level, g=0.2, b=1.0 - level, a=0.9))]))
         return VizMessage(TACTILE_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=entities).encode())
 
@@ -232,20 +302,37 @@ class FoxgloveConverter:
         return VizMessage(HANDS_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=entities).encode())
 
 
-@cache
-def _spheres_by_link(side: Side) -> dict[str, list[fm.SpherePrimitive]]:
+_SPHERES: dict[tuple[Side, str | None], dict[str, list[fm.SpherePrimitive]]] = {}
+
+
+def _spheres_by_link(side: Side, robot: Robot | None = None) -> dict[str, list[fm.SpherePrimitive]]:
+    key = (side, None if robot is None else str(robot.file))
+    if key not in _SPHERES:
+        _SPHERES[key] = _fit_spheres(side, robot)
+    return _SPHERES[key]
+
+
+def _fit_spheres(side: Side, robot: Robot | None) -> dict[str, list[fm.SpherePrimitive]]:
     by_link: dict[str, list[fm.SpherePrimitive]] = {}
-    for s in load_spheres("arm_hand", side):
+    if robot is None or _builtin(robot):
+        spheres = [(s.link, s) for s in load_spheres("arm_hand", side)]
+    else:  # fitted to the URDFs' collision geometry (cached: arm-control fitted them already)
+        from bunny.robots.spheregen import FitSettings, fit_part_cached
+
+        settings = FitSettings(margin_m=robot.spec.spheres.margin_m, max_per_link=robot.spec.spheres.max_per_link)
+        spheres = [(s.link, s) for s in fit_part_cached(robot.arm[side], settings)[0]]
+        spheres += [(HAND_PREFIX + s.link, s) for s in fit_part_cached(robot.hands[side], settings)[0]]
+    for link, s in spheres:
         d = 2 * s.radius_m
-        by_link.setdefault(s.link, []).append(fm.SpherePrimitive(
+        by_link.setdefault(link, []).append(fm.SpherePrimitive(
             pose=_pose(np.asarray(s.center_m)), size=_vec(np.full(3, d)),
             color=fm.Color(r=0.9, g=0.9, b=0.2, a=0.25)))
     return by_link
 
 
-def collision_spheres(side: Side, stamp_ns: int) -> fm.SceneUpdate:
+def collision_spheres(side: Side, stamp_ns: int, robot: Robot | None = None) -> fm.SceneUpdate:
     """The arm's and hand's collision spheres, one entity per link, locked to the link frame."""
-    by_link = _spheres_by_link(side)
+    by_link = _spheres_by_link(side, robot)
     return fm.SceneUpdate(entities=[
         fm.SceneEntity(timestamp=stamp(stamp_ns), frame_id=frame_id(side, link), id=f"spheres/{side}/{link}",
                        frame_locked=True, spheres=spheres)

@@ -89,7 +89,7 @@ def _decode_bytes(cls: type[BaseModel], obj: dict[str, Any]) -> dict[str, Any]:
 _NUMBER_KIND = {"f": {"type": "number"}, "b": {"type": "boolean"}}
 
 
-def _array_schema(dtype: str, dims: list[int | None], description: str) -> dict[str, Any]:
+def _array_schema(dtype: str, dims: list[int | tuple[int, ...] | None], description: str) -> dict[str, Any]:
     kind = np.dtype(dtype).kind
     if kind in "iu":
         info = np.iinfo(np.dtype(dtype))
@@ -98,7 +98,9 @@ def _array_schema(dtype: str, dims: list[int | None], description: str) -> dict[
         node = dict(_NUMBER_KIND[kind])
     for n in reversed(dims):
         node = {"type": "array", "items": node}
-        if n is not None:
+        if isinstance(n, tuple):  # one of several lengths
+            node["minItems"], node["maxItems"] = min(n), max(n)
+        elif n is not None:
             node["minItems"] = node["maxItems"] = n
     node["description"] = description.replace("; data is the raw little-endian C-order bytes",
                                               "; nested lists of numbers (JSON form)")
@@ -121,7 +123,8 @@ def _rewrite(node: Any, defs: dict[str, Any]) -> Any:
         merged = {**target, **{k: v for k, v in node.items() if k != "$ref"}}
         return _rewrite(merged, defs)
     if _is_array_map(node):
-        dims = [item.get("const") for item in node["properties"]["shape"]["prefixItems"]]
+        dims = [item.get("const", tuple(item["enum"]) if "enum" in item else None)
+                for item in node["properties"]["shape"]["prefixItems"]]
         return _array_schema(node["properties"]["dtype"]["const"], dims, node.get("description", ""))
     if node.get("type") == "string" and node.get("format") == "binary":
         out = {k: v for k, v in node.items() if k != "format"}

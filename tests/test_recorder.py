@@ -78,11 +78,15 @@ def test_json_form_writes_arrays_as_plottable_lists_and_its_schema_says_so() -> 
     assert json.loads(jsonform.to_json(msg))["fsr_counts"][:3] == [0, 1, 2]
     schema = jsonform.json_form_schema(TactileFrame)
     fsr = schema["properties"]["fsr_counts"]
-    assert fsr["type"] == "array" and fsr["minItems"] == fsr["maxItems"] == 30
+    assert fsr["type"] == "array" and "minItems" not in fsr  # a hand has any number of sensors
     assert fsr["items"] == {"type": "integer", "minimum": 0, "maximum": 65535}
     assert "$ref" not in json.dumps(jsonform.json_form_schema(HandTrackingFrame))
+    arm = ArmJointCommand(side="left", stamp_ns=1, q_rad=np.zeros(7))
+    arm_schema = jsonform.json_form_schema(ArmJointCommand)
+    q = arm_schema["properties"]["q_rad"]
+    assert (q["minItems"], q["maxItems"]) == (6, 7)  # an arm of 6 or 7 joints
     with pytest.raises(jsonschema.ValidationError):  # a wrong shape does not validate
-        jsonschema.validate({**json.loads(jsonform.to_json(msg)), "fsr_counts": [1, 2]}, schema)
+        jsonschema.validate({**json.loads(jsonform.to_json(arm)), "q_rad": [1.0, 2.0]}, arm_schema)
 
 
 # ----------------------------------------------------------------------------- writer

@@ -36,6 +36,7 @@ from bunny import jsonform
 from bunny.foxglove import FoxgloveConverter, schema_of
 from bunny.jsonform import MCAP_PROFILE
 from bunny.messages import Message
+from bunny.robots.robotfile import Robot
 
 log = logging.getLogger("bunny.recorder.writer")
 
@@ -78,6 +79,7 @@ class WriterSettings:
     fsync: bool = False
     foxglove: bool = True
     viz_rate_hz: float = 30.0
+    robot: Robot | None = None  # whose kinematics draw the 3D scene (None: the project's)
 
 
 def free_disk_bytes(path: Path) -> int:
@@ -108,7 +110,7 @@ class EpisodeWriter:
         self.failure: str | None = None
         self.finished = threading.Event()
         self._final_metadata: dict[str, dict[str, str]] = {}
-        self._converter = FoxgloveConverter(settings.viz_rate_hz) if settings.foxglove else None
+        self._converter = FoxgloveConverter(settings.viz_rate_hz, settings.robot) if settings.foxglove else None
 
     # -- public API (any thread)
     def start(self, metadata: dict[str, dict[str, str]], attachments: dict[str, bytes] | None = None) -> None:
