@@ -18,6 +18,9 @@ class ServiceInfo:
     pipeline: bool = True
     #: Its SCHED_RR priority under ``--realtime`` and in the deployments; None: it stays normal.
     realtime_priority: int | None = None
+    #: It runs any robot file's robot (its class's ``runs_any_robot``); else the default robot only,
+    #: and ``bunny up --robot`` / ``bunny demo --robot`` leave it out for another.
+    any_robot: bool = True
 
 
 #: In start order: the router first, the robot before anything that commands it.
@@ -27,13 +30,13 @@ SERVICES: tuple[ServiceInfo, ...] = (
     ServiceInfo("robot-driver", "bunny_services.robot_driver.service",
                 "applies commands to the arms and hands (MuJoCo or hardware)", realtime_priority=30),
     ServiceInfo("arm-control", "bunny_services.arm_control.service",
-                "wrist poses -> xArm7 joint commands (IK, collision, singularity)", realtime_priority=20),
+                "wrist poses -> arm joint commands (IK, collision, singularity)", realtime_priority=20),
     ServiceInfo("hand-retarget", "bunny_services.hand_retarget.service",
-                "finger keypoints -> Ability hand joint commands", realtime_priority=20),
+                "finger keypoints -> robot hand joint commands", realtime_priority=20),
     ServiceInfo("pose-bridge", "bunny_services.pose_bridge.service",
                 "Vision Pro hand tracking (gRPC) -> hand frames on the bus", realtime_priority=20),
     ServiceInfo("haptics-driver", "bunny_services.haptics_driver.service",
-                "touch readings -> vibration PWM over serial to the glove", realtime_priority=15),
+                "touch readings -> vibration PWM over serial to the glove", realtime_priority=15, any_robot=False),
     ServiceInfo("recorder", "bunny_services.recorder.service", "every stream -> MCAP episodes that open in Foxglove"),
     ServiceInfo("monitor", "bunny_services.monitor.service",
                 "which services are alive, their state, counters and loop timing", pipeline=False),

@@ -156,9 +156,10 @@ class Service(Generic[C]):
 
     name: ClassVar[str]
     config_model: ClassVar[type[ServiceConfig]]
-    #: Whether the service builds what it knows of the robot from the robot file (``robot``); one
-    #: that does not yet runs the default robot only, and refuses another.
-    reads_robot_file: ClassVar[bool] = False
+    #: Whether the service runs any robot file's robot (``robot``): it builds what it knows of the
+    #: robot from the file, or knows nothing of the robot. One that does not runs the default robot
+    #: only, and refuses another before anything starts.
+    runs_any_robot: ClassVar[bool] = False
 
     def __init__(self, config: C, bus: Bus) -> None:
         self.config = config
@@ -351,7 +352,7 @@ def config_from_args(model: type[C], args: argparse.Namespace) -> C:
 def check_robot(cls: type[Service[Any]], config: ServiceConfig) -> None:
     """Refuse, before anything starts, a robot a service cannot run: another robot than the default
     for a service that does not read robot files yet."""
-    if config.robot != DEFAULT_ROBOT and not cls.reads_robot_file:
+    if config.robot != DEFAULT_ROBOT and not cls.runs_any_robot:
         raise ConfigError(f"{cls.name} runs the {DEFAULT_ROBOT} robot only (it does not read robot files "
                           f"yet), not robot={config.robot}")
 

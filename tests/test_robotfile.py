@@ -303,9 +303,9 @@ def test_a_service_that_does_not_read_robot_files_refuses_another_robot(tmp_path
                                                                         capsys: pytest.CaptureFixture[str]) -> None:
     """Rather than run the xArm7 while told to run another robot, it exits 2 before anything starts."""
     from bunny.service import main
-    from bunny_services.robot_driver.service import RobotDriver
+    from bunny_services.haptics_driver.service import HapticsDriver
 
-    assert not RobotDriver.reads_robot_file
-    assert main(RobotDriver, ["--robot", str(user_robot(tmp_path)), "--print-config"]) == 2
-    assert "robot-driver runs the xarm7-ability robot only (it does not read robot files yet)" in \
+    assert not HapticsDriver.runs_any_robot  # (the Ability hand's 30 FSRs to the glove's motors)
+    assert main(HapticsDriver, ["--robot", str(user_robot(tmp_path)), "--print-config"]) == 2
+    assert "haptics-driver runs the xarm7-ability robot only (it does not read robot files yet)" in \
         capsys.readouterr().err

@@ -36,7 +36,7 @@ class ArmControl(Service[ArmControlConfig]):
 
     name = "arm-control"
     config_model = ArmControlConfig
-    reads_robot_file = True
+    runs_any_robot = True
 
     def start(self) -> None:
         cfg = self.config

@@ -25,7 +25,7 @@ class HandRetarget(Service[HandRetargetConfig]):
 
     name = "hand-retarget"
     config_model = HandRetargetConfig
-    reads_robot_file = True
+    runs_any_robot = True
 
     def start(self) -> None:
         cfg = self.config

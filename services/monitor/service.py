@@ -16,6 +16,7 @@ class Monitor(Service[MonitorConfig]):
     """Prints which bunny services are alive, their state, problem counters and loop timing."""
 
     name = "monitor"
+    runs_any_robot = True  # it knows nothing of the robot
     config_model = MonitorConfig
 
     def start(self) -> None:

@@ -26,6 +26,7 @@ class PoseBridge(Service[PoseBridgeConfig]):
     """Vision Pro hand tracking (the app's gRPC stream) -> HandTrackingFrame on bunny/vision/hands."""
 
     name = "pose-bridge"
+    runs_any_robot = True  # it knows nothing of the robot
     config_model = PoseBridgeConfig
 
     def __init__(self, config: PoseBridgeConfig, bus: Bus) -> None:

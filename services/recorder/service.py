@@ -23,7 +23,7 @@ class Recorder(Service[RecorderConfig]):
 
     name = "recorder"
     config_model = RecorderConfig
-    reads_robot_file = True
+    runs_any_robot = True
 
     def __init__(self, config: RecorderConfig, bus: Bus) -> None:
         super().__init__(config, bus)

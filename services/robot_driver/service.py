@@ -53,7 +53,7 @@ class RobotDriver(Service[RobotDriverConfig]):
 
     name = "robot-driver"
     config_model = RobotDriverConfig
-    reads_robot_file = True
+    runs_any_robot = True
 
     def __init__(self, config: RobotDriverConfig, bus: Bus) -> None:
         super().__init__(config, bus)

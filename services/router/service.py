@@ -12,6 +12,7 @@ class Router(Service[RouterConfig]):
     """Routes all bunny traffic between client sessions; publishes its own stats."""
 
     name = "router"
+    runs_any_robot = True  # it knows nothing of the robot
     config_model = RouterConfig
 
     def start(self) -> None:

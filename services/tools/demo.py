@@ -41,6 +41,7 @@ from bunny.messages import (
     ServiceStats,
 )
 from bunny.sched import process_scheduling
+from bunny.service import DEFAULT_ROBOT
 from bunny.stat_names import ArmControlGauge as ArmGauge
 from bunny.stat_names import BusCounter, HandRetargetGauge, HapticsGauge, per_key, per_side
 from bunny_services.registry import CONTROL_PATH, PIPELINE
@@ -52,7 +53,9 @@ from bunny_services.tools.up import (
     Supervisor,
     Topology,
     colocate_arg,
+    for_robot,
     parse_sets,
+    robot_arg,
     stack,
 )
 
@@ -160,13 +163,15 @@ def _pct(xs: list[float], q: float) -> float | None:
 
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         sets: dict[str, list[str]] | None = None, realtime: bool = False,
-        topology: Topology = "direct", colocate: Sequence[str] = CONTROL_PATH) -> dict[str, Any]:
+        topology: Topology = "direct", colocate: Sequence[str] = CONTROL_PATH,
+        robot: str | None = None) -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="bunny-demo-"))
-    boards, board_sets = _glove_boards(tmp)
+    names, left_out = for_robot([n for n in SERVICES if n != "visionpro-sim"], robot)
+    boards, board_sets = _glove_boards(tmp) if "haptics-driver" in names else ([], [])
 
     # arm-control compiles its solvers once, in the background on a fresh install (uncompiled until then)
     ours = {
@@ -175,10 +180,10 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         "pose-bridge": [f"port={avp_port}"],
     }
     extra = sets or {}
-    services = stack(endpoint, [n for n in SERVICES if n != "visionpro-sim"], router=True,
+    services = stack(endpoint, names, router=True,
                      sets={n: ours.get(n, []) + extra.get(n, []) for n in {*ours, *extra}}, realtime=realtime,
-                     topology=topology, colocate=colocate)
-    haptics = next(i for i, s in enumerate(services) if s.name == "haptics-driver")
+                     topology=topology, colocate=colocate, robot=robot)
+    haptics = next((i for i, s in enumerate(services) if s.name == "haptics-driver"), len(services))
     specs = [
         # the gloves' serial links exist before the driver opens them
         *services[:haptics], *boards, *services[haptics:],
@@ -190,7 +195,8 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     sup = Supervisor(specs, RestartPolicy(initial_s=0.5, max_s=2.0))
     trace = Trace()
     summary: dict[str, Any] = {"router": endpoint, "topology": topology, "colocate": list(colocate), "script": script,
-                               "emulated_glove": bool(boards)}
+                               "emulated_glove": bool(boards), "robot": robot or DEFAULT_ROBOT,
+                               "left_out": left_out}
     t_start = time.monotonic()
     sup.start()
     try:
@@ -199,7 +205,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
             bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
             bus.subscribe_any(keys.DATA, trace.on_data)
             bus.subscribe(keys.ALL_STATS, trace.on_stats)
-            wanted = {n for n in SERVICES if n != "visionpro-sim"}
+            wanted = set(names)
             deadline = time.monotonic() + 90
             # running, not only alive: a service's token is up while it still starts (arm-control
             # builds its solvers then), and the teleoperation window should not wait for it
@@ -310,7 +316,7 @@ def _ok(s: dict[str, Any]) -> bool:
     if "latency_ms" not in s or "error" in s:
         return False
     frames = max(1, s["frames"])
-    return (set(SERVICES) - {"visionpro-sim"} <= set(s["alive"])
+    return (set(SERVICES) - {"visionpro-sim", *s.get("left_out", [])} <= set(s["alive"])
             and s["frames_reaching_robot"]["hand"] >= 0.5 * frames
             and s["frames_reaching_robot"]["arm"] >= 0.1 * frames
             and s["recording"]["dropped"] == 0 and s["recording"]["messages"] > 0
@@ -358,6 +364,8 @@ def _print(s: dict[str, Any]) -> None:
         return
     print(f"operator script   {s['script']} (simulated Vision Pro), router {s['router']} ({s['topology']}), "
           f"start-up {s.get('startup_s', '-')} s")
+    print(f"robot             {s['robot']}" + (f" (left out, they run {DEFAULT_ROBOT} only: "
+                                               f"{', '.join(s['left_out'])})" if s["left_out"] else ""))
     print("streams (Hz)      " + "\n                  ".join(f"{k:<36} {v:7.1f}" for k, v in s["rates_hz"].items()))
     for path in ("hand", "arm"):
         lat = s["latency_ms"][path]
@@ -376,6 +384,7 @@ def _print(s: dict[str, Any]) -> None:
     print(f"haptics           frames {s['haptic_frames']}, emulated glove boards: "
           + ("; ".join(f"{k}: connected={v['connected']}" for k, v in s["glove_boards"].items())
              if s["emulated_glove"]
+             else "none (the haptics-driver is left out)" if "haptics-driver" in s["left_out"]
              else "none (needs a checkout's firmware/ and the AVR toolchain: bash firmware/ci.sh)"))
     print(f"cpu (% of a core) {s['cpu_percent']}")
     if "targets" in s:
@@ -409,9 +418,12 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--colocate", default=",".join(CONTROL_PATH), metavar="SERVICES",
                         help="comma-separated services that run as one process (`bunny group`; "
                              f"default {','.join(CONTROL_PATH)}; none: each alone)")
+    parser.add_argument("--robot", metavar="NAME_OR_FILE", help=f"the robot (default {DEFAULT_ROBOT}; bunny robots "
+                        "list); services that run the default robot only are left out (the haptics-driver)")
     args = parser.parse_args(argv)
     summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for),
-                  realtime=args.realtime, topology=args.topology, colocate=colocate_arg(args.colocate))
+                  realtime=args.realtime, topology=args.topology, colocate=colocate_arg(args.colocate),
+                  robot=robot_arg(args.robot))
     if args.json:
         print(json.dumps(summary, default=str))
     else:

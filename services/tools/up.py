@@ -28,7 +28,8 @@ from typing import Literal
 
 from bunny import exitreport
 from bunny.logs import fields, setup_logging
-from bunny_services.registry import CONTROL_PATH, PIPELINE, REALTIME
+from bunny.service import DEFAULT_ROBOT
+from bunny_services.registry import BY_NAME, CONTROL_PATH, PIPELINE, REALTIME
 
 log = logging.getLogger("bunny.up")
 
@@ -240,14 +241,23 @@ def _exit_text(code: int) -> str:
         return f"killed by signal {-code}"
 
 
+def for_robot(names: Sequence[str], robot: str | None) -> tuple[list[str], list[str]]:
+    """(the services of ``names`` that run ``robot``, those left out: they run the default robot only)."""
+    if robot is None or robot == DEFAULT_ROBOT:
+        return list(names), []
+    out = [n for n in names if n in BY_NAME and not BY_NAME[n].any_robot]
+    return [n for n in names if n not in out], out
+
+
 def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, list[str]],
           realtime: bool = False, topology: Topology | None = None,
-          colocate: Sequence[str] = ()) -> list[ProcessSpec]:
+          colocate: Sequence[str] = (), robot: str | None = None) -> list[ProcessSpec]:
     """The processes of ``names`` (in PIPELINE order), all joined to ``endpoint``; ``realtime``:
     the control path at its ``REALTIME`` priority; ``topology`` (default: ``default_topology``):
     how the services of ``PIPELINE`` exchange data (helpers such as the monitor stay clients);
     ``colocate``: services that run as one process (``bunny group``, named ``a+b+c``, where
-    the first of them would start). A setting in ``sets`` still wins."""
+    the first of them would start); ``robot``: the robot every service runs (a shipped robot's
+    name or a robot file; :func:`for_robot` says which services can). A setting in ``sets`` still wins."""
     default = default_topology(endpoint)
     topology = topology or default
     if topology == "direct" and default != "direct":
@@ -262,7 +272,8 @@ def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, 
     def settings(name: str) -> list[str]:
         own = peer if name in PIPELINE and name != "router" else []
         rt = ["scheduling.policy=rr", f"scheduling.priority={REALTIME[name]}"] if realtime and name in REALTIME else []
-        return [*own, *rt, *sets.get(name, [])]
+        which = [f"robot={robot}"] if robot is not None and name in BY_NAME else []
+        return [*own, *rt, *which, *sets.get(name, [])]
 
     specs = []
     for name in ordered:
@@ -282,6 +293,21 @@ def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, 
 
 def _flags(flag: str, values: Sequence[str]) -> list[str]:
     return [a for v in values for a in (flag, v)]
+
+
+def robot_arg(text: str | None) -> str | None:
+    """``--robot``: a shipped robot's name, or a robot file (made absolute: the services may start
+    elsewhere); it must load here, before anything starts."""
+    if text is None:
+        return None
+    from bunny.robots.robotfile import RobotFileError, load_robot, shipped_robots
+
+    value = text if text in shipped_robots() else str(Path(text).resolve())
+    try:
+        load_robot(value)
+    except RobotFileError as exc:
+        raise SystemExit(f"--robot {text}: {exc}") from None
+    return value
 
 
 def colocate_arg(text: str) -> list[str]:
@@ -319,17 +345,22 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--colocate", default=",".join(CONTROL_PATH), metavar="SERVICES",
                         help="comma-separated services that run as one process on one Zenoh session "
                              f"(`bunny group`; default {','.join(CONTROL_PATH)}; none: each alone)")
+    parser.add_argument("--robot", metavar="NAME_OR_FILE", help=f"the robot (default {DEFAULT_ROBOT}; bunny robots "
+                        "list); services that run the default robot only are left out")
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
     args = parser.parse_args(argv)
     names = args.only.split(",") if args.only else list(PIPELINE)
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
+    names, left_out = for_robot(names, robot_arg(args.robot))
     try:
         specs = stack(args.endpoint, names, router=not args.no_router, sets=parse_sets(args.set_for),
                       realtime=args.realtime, topology=args.topology,
-                      colocate=colocate_arg(args.colocate))
+                      colocate=colocate_arg(args.colocate), robot=robot_arg(args.robot))
     except ValueError as exc:
         raise SystemExit(f"bunny up: {exc}") from None
     setup_logging("info", args.log_format)
+    if left_out:
+        log.warning("left out, they run the %s robot only: %s", DEFAULT_ROBOT, ", ".join(left_out))
     sup = Supervisor(specs)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
