@@ -86,11 +86,26 @@ def test_the_project_robot_keeps_its_hand_placed_model() -> None:
 
 
 def test_arm_control_steps_a_robot_file_arm_safely_towards_a_target(tmp_path: Path) -> None:
-    """The xArm7 with LEAP hands (generated spheres): every step inside limits and speed caps, every
-    check above its margin, and the ee converges to a target 10 cm away."""
+    """The xArm7 with LEAP hands (generated spheres), the right one carrying a pod on its palm so the
+    two arms' sphere lists differ: every step inside limits and speed caps, every check above its
+    margin, and the ee converges to a target 10 cm away."""
+    import yaml
+
+    from bunny.robots.robotfile import ROBOTS_DIR
+
     path = xarm7_leap(tmp_path)
+    wide = tmp_path / "leap_right_wide.urdf"
+    wide.write_text((ROBOTS_DIR / "leap_hand/leap_hand_right.urdf").read_text()
+                    .replace('</robot>', '<link name="pod"><collision><geometry><box size="0.03 0.06 0.04"/></geometry>'
+                             '</collision></link><joint name="pod_fixed" type="fixed"><parent link="palm_lower"/>'
+                             '<child link="pod"/><origin xyz="-0.03 0.03 0.02"/></joint></robot>')
+                    .replace('filename="meshes/', f'filename="{ROBOTS_DIR}/leap_hand/meshes/'))
+    data = yaml.safe_load(path.read_text())
+    data["hands"]["right"]["urdf"] = str(wide)
+    path.write_text(yaml.safe_dump(data))
     cfg = ArmControlConfig.model_validate({"robot": str(path), "solver": {"codegen": False}})
     arms = {s: ArmController(s, cfg) for s in ("left", "right")}
+    assert len(arms["left"].models.fine.model.spheres) != len(arms["right"].models.fine.model.spheres)
     robot = load_robot(path)
     q = {s: np.array(robot.spec.arm.home_rad) for s in arms}
     goal = {}

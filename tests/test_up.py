@@ -230,3 +230,35 @@ def test_members_of_a_group_must_agree_on_the_bus_they_share() -> None:
     with ServiceProcess(args) as proc:
         assert proc.proc.wait(20) == 2
         assert "bus settings differ" in proc.stderr_tail()
+
+
+def test_another_robot_goes_to_every_service_that_runs_it_and_the_others_are_left_out() -> None:
+    from bunny_services.registry import PIPELINE
+    from bunny_services.tools.up import for_robot
+
+    names, left_out = for_robot(list(PIPELINE), "ur5e-leap")
+    assert left_out == ["haptics-driver"] and "haptics-driver" not in names
+    assert for_robot(list(PIPELINE), "xarm7-ability") == (list(PIPELINE), [])
+    specs = stack("tcp/127.0.0.1:7447", names, router=True, sets={}, robot="ur5e-leap", colocate=())
+    for spec in specs:
+        assert "robot=ur5e-leap" in spec.command, spec.name
+
+
+def test_the_registry_says_which_services_run_any_robot_as_their_classes_do() -> None:
+    import importlib
+
+    from bunny.service import Service
+    from bunny_services.registry import SERVICES
+
+    for info in SERVICES:
+        module = importlib.import_module(info.module)
+        (cls,) = {v for v in vars(module).values() if isinstance(v, type) and issubclass(v, Service)
+                  and v is not Service and v.__module__ == info.module}
+        assert cls.runs_any_robot == info.any_robot, info.name
+
+
+def test_bunny_up_refuses_a_robot_that_does_not_load_before_anything_starts(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("format: 1\nname: bad\n")
+    with pytest.raises(SystemExit, match=r"--robot .*bad.yaml: .*arm: Field required"):
+        up_cli(["--robot", str(bad)])

@@ -51,15 +51,17 @@ class Measurement:
     T_world_ee: np.ndarray  # (4, 4)
 
 
-def _hand_pairs(models: ArmModels) -> np.ndarray:
+def _hand_pairs(models: ArmModels, other: ArmModels | None = None) -> np.ndarray:
     """(moving fine spheres, fine spheres of the other arm): True where both are on the hand
-    (both arms' sphere lists have the same layout)."""
-    hand = np.array([s.body == models.fine.model.hand_body for s in models.fine.model.spheres])
-    return hand[models.moving_fine][:, None] & hand[None, :]
+    (``other`` None: the other arm's spheres have this arm's layout, as the project's robot's)."""
+    def on_hand(m: ArmModels) -> np.ndarray:
+        return np.array([s.body == m.fine.model.hand_body for s in m.fine.model.spheres])
+
+    return on_hand(models)[models.moving_fine][:, None] & on_hand(other or models)[None, :]
 
 
 def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray | None,
-                      act_m: float, act_env_m: float) -> Measurement:
+                      act_m: float, act_env_m: float, other: ArmModels | None = None) -> Measurement:
     """The measurements in plain numpy (``other_fine``: (n, 4) world spheres x, y, z, r, or None)."""
     kin = models.fine
     C, r = kin.centers_world(q), kin.radii_m
@@ -72,7 +74,7 @@ def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray |
     d_other = d_hand = np.array([np.inf])
     if other_fine is not None:
         d = (np.linalg.norm(Cm[:, None, :] - other_fine[None, :, :3], axis=2) - rm[:, None] - other_fine[None, :, 3])
-        hand = _hand_pairs(models)
+        hand = _hand_pairs(models, other)
         d_other, d_hand = d[~hand], d[hand]
     active = int((d_self < act_m).sum() + (d_env < act_env_m).sum() + (d_other < act_m).sum())
     return Measurement(float(d_self.min()), float(d_other.min()), float(d_env.min()), float(d_hand.min()),
@@ -104,7 +106,7 @@ class Measure:
     """
 
     def __init__(self, models: ArmModels, geometry: ca.Function | CFunction, compiled: bool,
-                 distances: Path | None = None) -> None:
+                 distances: Path | None = None, other: ArmModels | None = None) -> None:
         self._geometry = geometry
         self.compiled = compiled
         kin = models.fine
@@ -117,7 +119,7 @@ class Measure:
         self._rm = self._r[self._mv]
         self._box_c = np.array([c for c, _ in OBSTACLE_BOXES])[:, None, :]
         self._box_h = np.array([h for _, h in OBSTACLE_BOXES])[:, None, :]
-        self._hand = _hand_pairs(models)
+        self._hand = _hand_pairs(models, other)
         self._arm = ~self._hand
         self._kernel: _DistancesKernel | None = None
         if distances is not None:
@@ -127,7 +129,9 @@ class Measure:
                 log.error("not using %s (%s): the distances stay in numpy", distances, exc)
 
     @classmethod
-    def build(cls, models: ArmModels, *, codegen: bool, cache_dir: Path | None = None) -> Measure:
+    def build(cls, models: ArmModels, *, codegen: bool, cache_dir: Path | None = None,
+              other: ArmModels | None = None) -> Measure:
+        """``other``: the other arm's models, where its sphere layout is not this arm's."""
         geometry = _geometry_function(models)
         if codegen:
             h = hashlib.sha256(f"geometry {CHECKS_VERSION} {models.side}".encode() + geometry.serialize().encode())
@@ -140,8 +144,8 @@ class Measure:
                 except BuildError as exc:  # numpy measures the same, slower
                     log.error("the distances stay in numpy: %s", exc)
                     distances = None
-                return cls(models, CFunction.load(geometry, lib), True, distances)
-        return cls(models, geometry, False)
+                return cls(models, CFunction.load(geometry, lib), True, distances, other)
+        return cls(models, geometry, False, other=other)
 
     def __call__(self, q: np.ndarray, other_fine: np.ndarray | None, act_m: float, act_env_m: float) -> Measurement:
         fine, _, J, p, R = self._geometry(q)

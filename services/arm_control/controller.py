@@ -90,8 +90,11 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig,
     """The solver of this structure, built once per process (and compiled once per machine)."""
     models = arm_models(side, robot)
     other = arm_models("right" if side == "left" else "left", robot)
+    other_hand = () if robot == DEFAULT_ROBOT or not terms.collision else tuple(
+        s.body == other.coarse.model.hand_body for s in other.coarse.model.spheres)
     spec = ProblemSpec(side, terms.collision, terms.environment, terms.singularity, terms.ik_form,
-                       terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0)
+                       terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0,
+                       other_hand=other_hand)
     opts: dict[str, Any] = {"kind": solver.kind, "max_iter": solver.max_iter, "tol": solver.tol}
     key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen, solver.cache_dir, robot)
     # what the compiled library depends on (CODEGEN_VERSION: the objective's form and parameters)
@@ -114,7 +117,9 @@ def get_measure(side: Side, codegen: bool, cache_dir: str | None, robot: str = D
     """The safety filter's compiled measurements of one arm, built once per process."""
     from pathlib import Path
 
-    return Measure.build(arm_models(side, robot), codegen=codegen, cache_dir=Path(cache_dir) if cache_dir else None)
+    other = None if robot == DEFAULT_ROBOT else arm_models("right" if side == "left" else "left", robot)
+    return Measure.build(arm_models(side, robot), codegen=codegen, cache_dir=Path(cache_dir) if cache_dir else None,
+                         other=other)
 
 
 @dataclass(frozen=True)

@@ -69,10 +69,14 @@ class ProblemSpec:
     ik_form: str = "squared"
     collision_form: str = "hinge"
     n_other: int = 0  # the other arm's coarse spheres seen as parameters
+    #: Which of those are on its hand (empty: the other arm's layout is this arm's, as the project's
+    #: robot's; a robot file's left and right hands are fitted apart).
+    other_hand: tuple[bool, ...] = ()
 
     def key(self, model: ArmModel, extra: dict | None = None) -> str:
         """Hash of the spec, the model numbers and solver options: the cache key."""
-        h = hashlib.sha256(json.dumps({**asdict(self), **(extra or {})}, sort_keys=True).encode())
+        fields = {k: v for k, v in asdict(self).items() if k != "other_hand" or v}  # (keys from before it)
+        h = hashlib.sha256(json.dumps({**fields, **(extra or {})}, sort_keys=True).encode())
         hash_model(h, model)
         return h.hexdigest()[:16]
 
@@ -151,9 +155,10 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
         fixed_height, hand_body = coarse.model.fixed_height_links, coarse.model.hand_body
         moving = [i for i, s in enumerate(spheres) if s.link not in fixed_height]
         hinge = spec.collision_form == "hinge"  # (the paper's form keeps every pair, as the paper has it)
+        other_hand = spec.other_hand or tuple(s.body == hand_body for s in spheres)
         for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
-            for j in range(spec.n_other):  # (both arms' sphere lists have the same layout)
-                hands = (spheres[i].body == hand_body) + (spheres[j].body == hand_body)
+            for j in range(spec.n_other):
+                hands = (spheres[i].body == hand_body) + other_hand[j]
                 if hinge and hands == 2:
                     continue  # hand to hand: the filter's fine check
                 d_ij = ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j]
