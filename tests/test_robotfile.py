@@ -123,10 +123,13 @@ def test_the_project_robot_is_a_robot_file_with_the_description_numbers() -> Non
         np.testing.assert_allclose(Pose(rpy_rad=op).matrix()[:3, :3], np.array(R_HANDBASE_EE), atol=1e-12)
 
 
-def test_the_project_robot_home_is_robot_drivers() -> None:
-    from bunny_services.robot_driver.config import SimConfig
+def test_the_project_robot_home_is_where_robot_driver_always_started() -> None:
+    from bunny_services.robot_driver.config import RobotDriverConfig
+    from bunny_services.robot_driver.drivers.mujoco_sim import MujocoSim
 
-    assert load_robot("xarm7-ability").spec.arm.home_rad == SimConfig().home_q_rad
+    home = [0.0, -0.6, 0.0, 0.9, 0.0, 1.5, 0.0]  # robot-driver's own default before robot files
+    assert load_robot("xarm7-ability").spec.arm.home_rad == home
+    assert MujocoSim(RobotDriverConfig()).home_q_rad.tolist() == home
 
 
 def test_a_user_arm_and_the_leap_hand_load_from_their_urdfs(tmp_path: Path) -> None:
