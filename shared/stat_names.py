@@ -51,6 +51,8 @@ class ArmControlGauge(StrEnum):
     ROT_ERR_RAD = "rot_err_rad"
     MIN_SPHERE_DIST_M = "min_sphere_dist_m"
     SIGMA_MIN = "sigma_min"
+    #: 1 once the arm runs its compiled solver (a new robot's compile in the background for minutes).
+    SOLVER_COMPILED = "solver_compiled"
 
 
 class HandRetargetGauge(StrEnum):

@@ -165,6 +165,8 @@ class ArmControl(Service[ArmControlConfig]):
     def gauges(self) -> dict[str, float]:
         g: dict[str, float] = {Gauge.ENGAGED.value: float(self.teleop.state == "engaged")}
         for s in SIDES:
+            ctl = self.controllers[s]
+            g[per_side(s, Gauge.SOLVER_COMPILED)] = float(ctl.dls or ctl.solver.compiled)
             ms = np.asarray(self._solve_ms[s], float)
             if ms.size:
                 g[per_side(s, Gauge.SOLVE_MS_P50)] = float(np.percentile(ms, 50))

@@ -296,6 +296,7 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
                          "sigma_min": arm_g.get(per_side(s, ArmGauge.SIGMA_MIN))} for s in SIDES},
         "arm_engaged": bool(arm_g.get(ArmGauge.ENGAGED, 0.0)),
         "haptic_frames": haptic,
+        "solver_compiled": {s: arm_g.get(per_side(s, ArmGauge.SOLVER_COMPILED)) for s in SIDES},
         "glove_boards": {s: {"connected": haptics_g.get(per_side(s, HapticsGauge.BOARD_CONNECTED)),
                              "frames_bad": haptics_g.get(per_side(s, HapticsGauge.BOARD_FRAMES_BAD))} for s in SIDES},
         "rejections": {name: {k: v for k, v in cs.items()
@@ -377,6 +378,9 @@ def _print(s: dict[str, Any]) -> None:
     for svc, sides in s["solver_ms"].items():
         print(f"solver {svc:<14} " + ", ".join(f"{side} p50 {_fmt(v[0], ' ms')} p99 {_fmt(v[1], ' ms')}"
                                               for side, v in sides.items()))
+    if not all(s.get("solver_compiled", {}).values()):
+        print("solvers           arm-control ran its uncompiled solvers: the first run of a robot on a machine "
+              "compiles them in the background (minutes; ~4 for a robot file's); run again")
     for side, t in s["tracking"].items():
         print(f"arm {side:<5} tracking  position error {_fmt(t['pos_err_mm'], ' mm')}, "
               f"rotation {_fmt(t['rot_err_deg'], '°')}, "
