@@ -45,6 +45,30 @@ def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_p
 
 
 @pytest.mark.slow
+def test_bunny_demo_runs_a_robot_no_one_here_wrote_from_its_robot_file(tmp_path: Path) -> None:
+    """The xArm7 with the LEAP hands (their makers' URDFs): every service that runs any robot runs it
+    (the haptics-driver, the Ability hand's only, is left out and said so), commands reach both arms
+    and hands, the recording's /tf carries the LEAP hand's links."""
+    from robot_files import xarm7_leap
+
+    robot = xarm7_leap(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "8", "--robot", str(robot),
+                          "--set-for", "arm-control:solver.codegen=false",
+                          "--out", str(tmp_path / "rec"), "--json"], capture_output=True, text=True, timeout=300)
+    assert out.stdout.strip(), out.stderr[-3000:]
+    s = json.loads(out.stdout)
+    assert s["ok"], {k: s.get(k) for k in ("error", "alive", "frames", "frames_reaching_robot", "recording")}
+    assert s["robot"] == str(robot) and s["left_out"] == ["haptics-driver"]
+    assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "recorder"} <= set(s["alive"])
+    for path in ("hand", "arm"):
+        assert s["poses_applied"][path]["applied_pct"] > 0
+    with open(s["recording"]["path"], "rb") as f:
+        reader = make_reader(f)
+        tf = next(reader.iter_messages(topics=["/tf"]))[2].data
+    assert b"/hand_thumb_tip_head" in tf  # the LEAP hand's fingertip frame, drawn from its URDF
+
+
+@pytest.mark.slow
 def test_a_service_that_fails_at_start_stops_the_demo_within_seconds_naming_it_and_its_error(tmp_path: Path) -> None:
     t0 = time.monotonic()
     out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "8",
