@@ -37,10 +37,7 @@ from bunny.robots import (
     load_pinocchio,
     load_spheres,
 )
-from bunny.robots.robotfile import HandSpec, Robot, TouchSensor
-
-#: Hand links of a robot file's hand are ``{side}/hand_<link>`` (:mod:`bunny.robots.mjscene`'s prefix).
-HAND_PREFIX = "hand_"
+from bunny.robots.robotfile import HAND_PREFIX, Robot
 
 TF_TOPIC = "/tf"
 SPHERES_TOPIC = "/scene/collision_spheres"
@@ -89,40 +86,29 @@ class ArmHandKinematics:
 
         self._pin = pin
         self.side = side
-        self.robot = robot if robot is not None and not _builtin(robot) else None
-        if self.robot is None:
-            self.model = load_pinocchio("arm_hand", side)
-            self.data = self.model.createData()
-            self.frames = self.FRAMES
-            self.sensor_frames: tuple[str, ...] = FSR_SITE_NAMES
-            self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in ARM_JOINT_NAMES])
-            self._hand_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in HAND_JOINT_NAMES])
-            self.frame_ids = {name: self.model.getFrameId(name) for name in self.FRAMES}
-            self.base_m = np.asarray(BIMANUAL_BASE_POS_M[side], dtype=float)
+        self.robot = robot if robot is not None and not robot.builtin else None
+        if self.robot is not None:
+            from bunny.robots.chain import ArmHandChain
+
+            self.chain = ArmHandChain(self.robot, side)
+            self.frames, self.sensor_frames = self.chain.frames, self.chain.sensor_frames
             return
-        arm, hand, spec = self.robot.arm[side], self.robot.hands[side], self.robot.spec
-        self.arm_model, self.hand_model = pin.buildModelFromXML(arm.urdf.text), pin.buildModelFromXML(hand.urdf.text)
-        self.arm_data, self.hand_data = self.arm_model.createData(), self.hand_model.createData()
-        arm_links = [link for link in arm.urdf.links if link in arm.urdf.below(arm.base_link)]
-        hand_links = [link for link in hand.urdf.links if link in hand.urdf.below(hand.base_link)]
-        self._arm_frames = {link: self.arm_model.getFrameId(link) for link in arm_links}
-        self._hand_frames = {HAND_PREFIX + link: self.hand_model.getFrameId(link) for link in hand_links}
-        self.frames = (*self._arm_frames, *self._hand_frames)
-        self.sensor_frames = tuple(HAND_PREFIX + (t.link_name if t else f) for t, f in _sensor_links(spec.hands[side]))
-        self._arm_idx = np.array([self.arm_model.idx_qs[self.arm_model.getJointId(n)] for n in arm.joint_names])
-        self._hand_idx = np.array([self.hand_model.idx_qs[self.hand_model.getJointId(n)]
-                                   for n in hand.full_joint_names])
-        self._T_world_root = spec.placement[side].matrix()
-        self._flange = self.arm_model.getFrameId(arm.tip_link or "")
-        self._T_flange_base = spec.mount[side].matrix()
-        self._hand_base = self.hand_model.getFrameId(hand.base_link)
+        self.model = load_pinocchio("arm_hand", side)
+        self.data = self.model.createData()
+        self.frames = self.FRAMES
+        self.sensor_frames = FSR_SITE_NAMES
+        self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in ARM_JOINT_NAMES])
+        self._hand_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in HAND_JOINT_NAMES])
+        self.frame_ids = {name: self.model.getFrameId(name) for name in self.FRAMES}
+        self.base_m = np.asarray(BIMANUAL_BASE_POS_M[side], dtype=float)
 
     def q(self, arm_q_rad: np.ndarray, hand_q_rad: np.ndarray | None) -> np.ndarray:
         """The configuration from the message orders (a hand vector of another length than the
         hand's joints leaves the hand at zero)."""
         if self.robot is not None:
-            return np.concatenate([arm_q_rad, hand_q_rad if hand_q_rad is not None and
-                                   len(hand_q_rad) == len(self._hand_idx) else np.zeros(len(self._hand_idx))])
+            n = self.chain.n_hand
+            return np.concatenate([arm_q_rad, hand_q_rad if hand_q_rad is not None and len(hand_q_rad) == n
+                                   else np.zeros(n)])
         q = np.zeros(self.model.nq)
         q[self._arm_idx] = arm_q_rad
         if hand_q_rad is not None and len(hand_q_rad) == len(HAND_JOINT_NAMES):
@@ -131,47 +117,19 @@ class ArmHandKinematics:
 
     def poses(self, q: np.ndarray, names: tuple[str, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
         """World (position, rotation) of the named frames at configuration ``q``."""
-        pin = self._pin
         if self.robot is not None:
-            return [(T[:3, 3].copy(), T[:3, :3].copy()) for T in self._world_frames(q, names)]
-        pin.forwardKinematics(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
+            n = self.chain.n_arm
+            return [(T[:3, 3].copy(), T[:3, :3].copy()) for T in self.chain.world(q[:n], q[n:], names)]
+        self._pin.forwardKinematics(self.model, self.data, q)
+        self._pin.updateFramePlacements(self.model, self.data)
         out = []
         for name in names:
             M = self.data.oMf[self.frame_ids[name]]
             out.append((M.translation + self.base_m, M.rotation.copy()))
         return out
 
-    def _world_frames(self, q: np.ndarray, names: tuple[str, ...]) -> list[np.ndarray]:
-        pin = self._pin
-        n_arm = len(self._arm_idx)
-        qa, qh = pin.neutral(self.arm_model), pin.neutral(self.hand_model)
-        qa[self._arm_idx], qh[self._hand_idx] = q[:n_arm], q[n_arm:]
-        pin.framesForwardKinematics(self.arm_model, self.arm_data, qa)
-        pin.framesForwardKinematics(self.hand_model, self.hand_data, qh)
-        T_world_hand_root = (self._T_world_root @ self.arm_data.oMf[self._flange].homogeneous @ self._T_flange_base
-                             @ np.linalg.inv(self.hand_data.oMf[self._hand_base].homogeneous))
-        out = []
-        for name in names:
-            if name in self._arm_frames:
-                out.append(self._T_world_root @ self.arm_data.oMf[self._arm_frames[name]].homogeneous)
-            else:
-                out.append(T_world_hand_root @ self.hand_data.oMf[self._hand_frames[name]].homogeneous)
-        return out
-
     def positions(self, q: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
         return np.array([p for p, _ in self.poses(q, names)])
-
-
-def _builtin(robot: Robot) -> bool:
-    return robot.arm["right"].urdf_path is None and all(h.urdf_path is None for h in robot.hands.values())
-
-
-def _sensor_links(hand: HandSpec) -> list[tuple[TouchSensor | None, str]]:
-    """Each touch sensor (None: a fingertip standing in for one) and its link, in wire order."""
-    if hand.touch_sensors:
-        return [(t, t.link_name) for t in hand.touch_sensors]
-    return [(None, tip) for tip in hand.fingertips]
 
 
 def _quat(R: np.ndarray) -> fm.Quaternion:
@@ -266,7 +224,7 @@ class FoxgloveConverter:
     def _tactile(self, msg: TactileFrame) -> VizMessage:
         counts = msg.fsr_counts.astype(float)
         kin = self.kinematics(msg.side)
-        sensors = [] if kin.robot is None else _sensor_links(kin.robot.spec.hands[msg.side])
+        sensors = [] if kin.robot is None else kin.robot.spec.hands[msg.side].sensor_links
         offsets = ([np.zeros(3)] * len(kin.sensor_frames) if kin.robot is None else
                    [np.asarray(t.xyz_m) if t else np.zeros(3) for t, _ in sensors])
         entities = []
@@ -314,7 +272,7 @@ def _spheres_by_link(side: Side, robot: Robot | None = None) -> dict[str, list[f
 
 def _fit_spheres(side: Side, robot: Robot | None) -> dict[str, list[fm.SpherePrimitive]]:
     by_link: dict[str, list[fm.SpherePrimitive]] = {}
-    if robot is None or _builtin(robot):
+    if robot is None or robot.builtin:
         spheres = [(s.link, s) for s in load_spheres("arm_hand", side)]
     else:  # fitted to the URDFs' collision geometry (cached: arm-control fitted them already)
         from bunny.robots.spheregen import FitSettings, fit_part_cached

@@ -240,7 +240,7 @@ def _is_project_robot(robot: Robot) -> bool:
     """Builtin arm and hands, mounted and placed as the generated models are: the hand-placed spheres apply."""
     from bunny.robots.description import HAND_MOUNT_POSE
 
-    parts_builtin = robot.arm["right"].urdf_path is None and all(h.urdf_path is None for h in robot.hands.values())
+    parts_builtin = robot.builtin
     return parts_builtin and all(
         np.allclose(robot.spec.mount[s].matrix()[:3, 3], HAND_MOUNT_POSE.pos_m)
         and np.allclose(robot.spec.mount[s].matrix()[:3, :3], np.eye(3))

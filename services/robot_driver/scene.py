@@ -114,7 +114,7 @@ def build_scene_spec(robot: Robot | None = None, touch_margin_m: float = 0.002) 
     the names of the robot's joints, actuators and sensors in it."""
     robot = robot if robot is not None else load_robot(DEFAULT_ROBOT)
     spec, names = scene_spec(robot)
-    if robot.arm["right"].urdf_path is None and all(h.urdf_path is None for h in robot.hands.values()):
+    if robot.builtin:
         fit_touch_zones(spec, touch_margin_m)  # the generated Ability hands' FSR sites
     hand_bodies = {n for s in SIDES for n in names.hand_bodies[s]}
     for geom in spec.geoms:

@@ -27,9 +27,8 @@ from bunny.frames import quat_wxyz_from_matrix
 from bunny.messages import SIDES, Side
 
 from .description import FLOOR_Z_M, PEDESTAL_GEOM, SCENE_PREFIX, TABLE_GEOM
-from .robotfile import Part, Pose, Robot
+from .robotfile import HAND_PREFIX, Part, Pose, Robot
 
-HAND_PREFIX = "hand_"
 #: Robot geoms collide with objects and the table, never with each other (as the generated
 #: bimanual model's: arm-control keeps the arms apart; the simulation must not jam them).
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 2, 1
@@ -72,14 +71,10 @@ def _set_damping(joint: mujoco.MjsJoint, damping: float) -> None:
         joint.damping = [damping, 0.0, 0.0]  # MuJoCo 4: the linear term of its damping polynomial
 
 
-def _is_builtin(robot: Robot) -> bool:
-    return all(p.urdf_path is None for p in (robot.arm["right"], *robot.hands.values()))
-
-
 def scene_spec(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
     """The robot's bimanual scene (no task objects: :mod:`bunny_services.robot_driver.scene` adds them)."""
-    if _is_builtin(robot):
-        return _builtin(robot)
+    if robot.builtin:
+        return _builtin_scene(robot)
     scene = mujoco.MjSpec()
     scene.modelname = f"bimanual_{robot.name}"
     scene.compiler.degree = False
@@ -143,16 +138,14 @@ def _attach_side(scene: mujoco.MjSpec, robot: Robot, side: Side) -> dict[str, tu
         site = scene.body(hand_prefix + tip).add_site(name=f"{hand_prefix}{tip}_site", size=[0.004, 0, 0])
         tips.append(site.name)
     sensors = []
-    if hand_spec.touch_sensors:
-        for s in hand_spec.touch_sensors:
-            site = scene.body(hand_prefix + s.link_name).add_site(name=hand_prefix + s.name, pos=list(s.xyz_m),
-                                                                  size=[SENSOR_SITE_RADIUS_M, 0, 0])
-            sensors.append(site.name)
-    else:  # no sensors: each fingertip senses contact
-        for tip in hand_spec.fingertips:
-            site = scene.body(hand_prefix + tip).add_site(name=f"{hand_prefix}{tip}_touch",
-                                                          size=[FINGERTIP_TOUCH_RADIUS_M, 0, 0])
-            sensors.append(site.name)
+    for sensor, link in hand_spec.sensor_links:
+        if sensor is not None:
+            site = scene.body(hand_prefix + link).add_site(name=hand_prefix + sensor.name, pos=list(sensor.xyz_m),
+                                                           size=[SENSOR_SITE_RADIUS_M, 0, 0])
+        else:  # no sensors: each fingertip senses contact
+            site = scene.body(hand_prefix + link).add_site(name=f"{hand_prefix}{link}_touch",
+                                                           size=[FINGERTIP_TOUCH_RADIUS_M, 0, 0])
+        sensors.append(site.name)
     for name in sensors:
         scene.add_sensor(name=name, type=mujoco.mjtSensor.mjSENS_TOUCH, objtype=mujoco.mjtObj.mjOBJ_SITE, objname=name)
     bodies = [b.name for b in scene.bodies if b.name.startswith(hand_prefix)]
@@ -163,7 +156,7 @@ def _attach_side(scene: mujoco.MjSpec, robot: Robot, side: Side) -> dict[str, tu
             "hand_bodies": (hand_prefix + hand_part.base_link, *bodies)}
 
 
-def _builtin(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
+def _builtin_scene(robot: Robot) -> tuple[mujoco.MjSpec, SceneNames]:
     from . import HAND_LINK_NAMES, build_mjcf
 
     spec = mujoco.MjSpec.from_string(build_mjcf("bimanual"))

@@ -34,6 +34,9 @@ from bunny.messages import SIDES, Side
 #: The robot files shipped with the package (``bunny robots list``).
 ROBOTS_DIR = Path(__file__).resolve().parent / "files"
 FORMAT_VERSION = 1
+#: A hand's links in the bimanual scene and the 3D view: ``hand_<link>`` (an arm and a hand URDF may
+#: share link names).
+HAND_PREFIX = "hand_"
 BUILTIN_PREFIX = "builtin:"
 #: MANO-21 keypoint layout of the operator's hand (the retargeting vectors index it).
 HUMAN_KEYPOINTS = 21
@@ -138,6 +141,14 @@ class HandSpec(_Strict):
     scale: float = Field(default=1.0, gt=0, description="Human vectors are multiplied by it")
     limits: dict[str, JointOverride] = Field(default_factory=dict)
     sim: SimGains
+
+    @property
+    def sensor_links(self) -> list[tuple[TouchSensor | None, str]]:
+        """Each touch sensor (None: a fingertip standing in for one, as the simulation senses) and its
+        link, wire order."""
+        if self.touch_sensors:
+            return [(t, t.link_name) for t in self.touch_sensors]
+        return [(None, tip) for tip in self.fingertips]
 
 
 class SphereSettings(_Strict):
@@ -432,6 +443,11 @@ class Robot:
     @property
     def name(self) -> str:
         return self.spec.name
+
+    @property
+    def builtin(self) -> bool:
+        """Arm and hands are the project's generated models (their own scene, spheres and 3D view)."""
+        return self.arm["right"].urdf_path is None and all(h.urdf_path is None for h in self.hands.values())
 
 
 def shipped_robots() -> dict[str, Path]:

@@ -1,0 +1,61 @@
+"""World kinematics of a robot file's arm and hand: Pinocchio on their URDFs, the hand at its mount on
+the flange, the arm's base link at its placement.
+
+Frames are named as the simulation's scene names them (:mod:`bunny.robots.mjscene`, less the side
+prefix): arm links as the arm URDF names them, hand links ``hand_<link>`` (an arm and a hand URDF
+may share link names). Joints in the robot file's orders: the arm's wire order, the hand's full
+state (every movable joint, URDF order).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from bunny.messages import Side
+
+from .robotfile import HAND_PREFIX, Robot
+
+
+class ArmHandChain:
+    """One side's arm + hand of a robot file."""
+
+    def __init__(self, robot: Robot, side: Side) -> None:
+        arm, hand, spec = robot.arm[side], robot.hands[side], robot.spec
+        self.arm_model, self.hand_model = pin.buildModelFromXML(arm.urdf.text), pin.buildModelFromXML(hand.urdf.text)
+        self.arm_data, self.hand_data = self.arm_model.createData(), self.hand_model.createData()
+        below_arm, below_hand = arm.urdf.below(arm.base_link), hand.urdf.below(hand.base_link)
+        self._arm_frames = {link: self.arm_model.getFrameId(link) for link in arm.urdf.links if link in below_arm}
+        self._hand_frames = {HAND_PREFIX + link: self.hand_model.getFrameId(link)
+                             for link in hand.urdf.links if link in below_hand}
+        #: Every frame: the arm's links, then the hand's.
+        self.frames: tuple[str, ...] = (*self._arm_frames, *self._hand_frames)
+        #: The frame of each touch sensor, wire order (the fingertips where the hand has none).
+        self.sensor_frames: tuple[str, ...] = tuple(HAND_PREFIX + link for _, link in spec.hands[side].sensor_links)
+        self._arm_idx = np.array([self.arm_model.idx_qs[self.arm_model.getJointId(n)] for n in arm.joint_names])
+        self._hand_idx = np.array([self.hand_model.idx_qs[self.hand_model.getJointId(n)]
+                                   for n in hand.full_joint_names])
+        self.n_arm, self.n_hand = len(self._arm_idx), len(self._hand_idx)
+        pin.framesForwardKinematics(self.arm_model, self.arm_data, pin.neutral(self.arm_model))
+        # the placement puts the base link in the world; Pinocchio's universe is the URDF's root
+        self._T_world_root = spec.placement[side].matrix() @ np.linalg.inv(
+            self.arm_data.oMf[self.arm_model.getFrameId(arm.base_link)].homogeneous)
+        self._flange = self.arm_model.getFrameId(spec.arm.flange_link)
+        self._T_flange_base = spec.mount[side].matrix()
+        self._hand_base = self.hand_model.getFrameId(hand.base_link)
+
+    def world(self, arm_q_rad: np.ndarray, hand_q_rad: np.ndarray, names: tuple[str, ...]) -> list[np.ndarray]:
+        """World poses (4, 4) of the named frames."""
+        qa, qh = pin.neutral(self.arm_model), pin.neutral(self.hand_model)
+        qa[self._arm_idx], qh[self._hand_idx] = arm_q_rad, hand_q_rad
+        pin.framesForwardKinematics(self.arm_model, self.arm_data, qa)
+        pin.framesForwardKinematics(self.hand_model, self.hand_data, qh)
+        T_world_hand_root = (self._T_world_root @ self.arm_data.oMf[self._flange].homogeneous @ self._T_flange_base
+                             @ np.linalg.inv(self.hand_data.oMf[self._hand_base].homogeneous))
+        out = []
+        for name in names:
+            if name in self._arm_frames:
+                out.append(self._T_world_root @ self.arm_data.oMf[self._arm_frames[name]].homogeneous)
+            else:
+                out.append(T_world_hand_root @ self.hand_data.oMf[self._hand_frames[name]].homogeneous)
+        return out
