@@ -6,6 +6,7 @@ import functools
 
 import numpy as np
 
+from bunny.messages import SIDES
 from bunny.robots.clearance import Clearance
 
 HOME_RAD = np.array([0.0, -0.6, 0.0, 0.9, 0.0, 1.5, 0.0])
@@ -53,3 +54,24 @@ def test_the_fingers_are_measured_where_they_are_not_held_open() -> None:
 def test_a_nan_joint_gives_nan_not_a_distance() -> None:
     c = _measure(left=HOME_RAD * np.nan)
     assert np.isnan(c.self_m) and np.isnan(c.between_arms_m) and np.isnan(c.env_m)
+
+
+def test_a_robot_file_robot_is_refereed_by_the_spheres_fitted_to_its_urdfs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The xArm7 with LEAP hands: clear at home; an arm folded into the table, and the two hands
+    driven into each other, read as overlaps; fingers closing on themselves do not (they meet to grasp)."""
+    from robot_files import xarm7_leap
+
+    from bunny.robots.robotfile import load_robot
+
+    robot = load_robot(xarm7_leap(tmp_path))
+    c = Clearance(robot)
+    home = np.array(robot.spec.arm.home_rad)
+    open_hand = {s: np.zeros(16) for s in SIDES}
+    at_home = c.measure({s: (home, open_hand[s]) for s in SIDES})
+    assert at_home.min_m > 0.02, at_home
+    fist = np.zeros(16)
+    fist[[1, 2, 3, 5, 6, 7, 9, 10, 11]] = 1.2  # the three fingers curled (flexion joints; LEAP's ids)
+    assert c.measure({s: (home, fist) for s in SIDES}).self_m > 0.0  # the hand's own parts apart
+    down = home.copy()
+    down[1] = 1.4  # joint 2 forward: the arm into the table
+    assert c.measure({"left": (down, open_hand["left"]), "right": (home, open_hand["right"])}).env_m < 0

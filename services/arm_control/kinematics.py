@@ -28,6 +28,7 @@ import pinocchio as pin
 from bunny.messages import Side
 from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, load_pinocchio, load_spheres
 from bunny.robots import R_HANDBASE_EE as _R_HANDBASE_EE
+from bunny.robots.chain import fixed_height_links
 from bunny.robots.description import FIXED_HEIGHT_LINKS
 from bunny.robots.robotfile import Pose, Robot
 from bunny.robots.spheres import moving_body_parents, pairs_by_link
@@ -143,12 +144,7 @@ def robot_arm_model(robot: Robot, side: Side) -> ArmModel:
     if base_frame.parentJoint != 0:
         raise ValueError(f"the arm's base link {arm.base_link} moves (a joint above it)")
     T_world_base = spec.placement[side].matrix() @ np.linalg.inv(_se3(base_frame.placement))
-    # Bodies that only turn about the vertical: the base's, and the first joint's when its axis is vertical.
-    fixed = [link for link, (body, _) in tree.items() if body == arm.base_link]
-    first_axis_world = T_world_base[:3, :3] @ M[0][:3, :3] @ np.array(axes[0])
-    if abs(first_axis_world[2]) > 1 - 1e-6:
-        first_body = tree[arm.urdf.joint(arm.joint_names[0]).child][0]
-        fixed += [link for link, (body, _) in tree.items() if body == first_body]
+    fixed = fixed_height_links(robot, side)
     body_tree = {**tree, **{link: tree[hand_body] for link in hand.urdf.links}}
     pairs = pairs_by_link([s.body for s in spheres], body_tree)
     q_min, q_max = arm.lower_rad, arm.upper_rad

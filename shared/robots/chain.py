@@ -16,6 +16,30 @@ from bunny.messages import Side
 
 from .robotfile import HAND_PREFIX, Robot
 
+#: How close to vertical (in the world) a first joint's axis must be for its link to count as fixed-height.
+VERTICAL_COS = 1 - 1e-6
+
+
+def fixed_height_links(robot: Robot, side: Side) -> tuple[str, ...]:
+    """Arm links that only turn about the vertical on the pedestal: the base's body, and the first
+    joint's when its axis is vertical in the world. They stand next to the other arm's on the
+    pedestal: the world and other-arm checks leave them out (as the project robot's link_base, link1)."""
+    arm, spec = robot.arm[side], robot.spec
+    tree = arm.urdf.moving_bodies(arm.base_link)
+    fixed = [link for link, (body, _) in tree.items() if body == arm.base_link]
+    model = pin.buildModelFromXML(arm.urdf.text)
+    data = model.createData()
+    q0 = pin.neutral(model)
+    pin.framesForwardKinematics(model, data, q0)
+    pin.computeJointJacobians(model, data, q0)
+    first = model.getJointId(arm.joint_names[0])
+    axis_root = pin.getJointJacobian(model, data, first, pin.ReferenceFrame.WORLD)[3:, model.joints[first].idx_v]
+    R_world_root = spec.placement[side].matrix()[:3, :3] @ data.oMf[model.getFrameId(arm.base_link)].rotation.T
+    if abs((R_world_root @ axis_root)[2]) > VERTICAL_COS:
+        first_body = tree[arm.urdf.joint(arm.joint_names[0]).child][0]
+        fixed += [link for link, (body, _) in tree.items() if body == first_body]
+    return tuple(fixed)
+
 
 class ArmHandChain:
     """One side's arm + hand of a robot file."""

@@ -33,12 +33,13 @@ from .description import (
     PEDESTAL_GEOM,
     TABLE_GEOM,
 )
-from .spheres import STRUCTURAL_PAIR_M, collision_pairs, load_spheres
+from .robotfile import HAND_PREFIX, Part, Robot, UrdfJoint
+from .spheres import STRUCTURAL_PAIR_M, collision_pairs, load_spheres, pairs_by_link
 
 #: Joint-range samples that decide it (seeded: the same pairs every run).
 STRUCTURE_SAMPLES = 600
 
-#: (arm q (7,), hand q (10,)) in ARM_JOINT_NAMES and HAND_JOINT_NAMES order, radians.
+#: (arm q, hand q) in the robot's orders (the project's: ARM_JOINT_NAMES and HAND_JOINT_NAMES), radians.
 ArmHandQ = tuple[np.ndarray, np.ndarray]
 
 
@@ -55,8 +56,34 @@ class ClearanceResult:
         return min(self.self_m, self.between_arms_m, self.env_m)
 
 
-class _Side:
-    """One arm and hand: its spheres in world coordinates at (arm q, hand q)."""
+class _Spheres:
+    """One arm and hand's spheres, pairs and limits (q_lo, q_hi: arm then hand joints)."""
+
+    n_arm: int
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    radius_m: np.ndarray
+    moving: np.ndarray
+    pairs: np.ndarray
+
+    def centers_world(self, arm_q_rad: np.ndarray, hand_q_rad: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _apart_somewhere(self, pairs: np.ndarray) -> np.ndarray:
+        """True for pairs that separate beyond STRUCTURAL_PAIR_M somewhere in the joint range."""
+        rng = np.random.default_rng(7)
+        lo, hi = np.maximum(self.q_lo, -np.pi), np.minimum(self.q_hi, np.pi)
+        d_max = np.full(len(pairs), -np.inf)
+        for q in rng.uniform(lo, hi, (STRUCTURE_SAMPLES, len(lo))):
+            c = self.centers_world(q[:self.n_arm], q[self.n_arm:])
+            d = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
+            d_max = np.maximum(d_max, d - self.radius_m[pairs[:, 0]] - self.radius_m[pairs[:, 1]])
+        return d_max >= STRUCTURAL_PAIR_M
+
+
+
+class _Side(_Spheres):
+    """The project's arm and hand: its spheres in world coordinates at (arm q, hand q)."""
 
     def __init__(self, side: Side) -> None:
         self.model = load_pinocchio("arm_hand", side)
@@ -66,6 +93,7 @@ class _Side:
         if self.model.nq != len(names):
             raise ValueError(f"the {side} arm and hand have {self.model.nq} coordinates, not {len(names)}")
         self.idx_q = np.array([j.idx_q for j in joints])
+        self.n_arm = len(ARM_JOINT_NAMES)
         self.q_lo = np.array([self.model.lowerPositionLimit[j.idx_q] for j in joints])
         self.q_hi = np.array([self.model.upperPositionLimit[j.idx_q] for j in joints])
         spheres = load_spheres("arm_hand", side)
@@ -81,17 +109,6 @@ class _Side:
                          dtype=np.int64).reshape(-1, 2)
         self.pairs = pairs[self._apart_somewhere(pairs)]
 
-    def _apart_somewhere(self, pairs: np.ndarray) -> np.ndarray:
-        """True for pairs that separate beyond STRUCTURAL_PAIR_M somewhere in the joint range."""
-        rng = np.random.default_rng(7)
-        lo, hi = np.maximum(self.q_lo, -np.pi), np.minimum(self.q_hi, np.pi)
-        d_max = np.full(len(pairs), -np.inf)
-        for q in rng.uniform(lo, hi, (STRUCTURE_SAMPLES, len(lo))):
-            c = self.centers_world(q[:7], q[7:])
-            d = np.linalg.norm(c[pairs[:, 0]] - c[pairs[:, 1]], axis=1)
-            d_max = np.maximum(d_max, d - self.radius_m[pairs[:, 0]] - self.radius_m[pairs[:, 1]])
-        return d_max >= STRUCTURAL_PAIR_M
-
     def centers_world(self, arm_q_rad: np.ndarray, hand_q_rad: np.ndarray) -> np.ndarray:
         """(n, 3) sphere centres in the world frame."""
         q = np.zeros(self.model.nq)
@@ -100,6 +117,51 @@ class _Side:
         R = np.array([self.data.oMf[f].rotation for f in self.frames])[self.frame_of]
         p = np.array([self.data.oMf[f].translation for f in self.frames])[self.frame_of]
         return np.einsum("nij,nj->ni", R, self.center_link_m) + p + self.p_world_base
+
+
+class _FileSide(_Spheres):
+    """One arm and hand of a robot file: the spheres fitted to its URDFs (the hand's on its measured
+    joints), the adjacency rule from the URDFs' trees (the hand's base on the flange's body), the
+    hand's own parts apart and the structural pairs dropped as for the project's robot."""
+
+    def __init__(self, robot: Robot, side: Side) -> None:
+        from .chain import ArmHandChain, fixed_height_links
+        from .spheregen import FitSettings, fit_part_cached
+
+        arm, hand, spec = robot.arm[side], robot.hands[side], robot.spec
+        self.chain = ArmHandChain(robot, side)
+        settings = FitSettings(margin_m=spec.spheres.margin_m, max_per_link=spec.spheres.max_per_link)
+        spheres = [(s.link, s) for s in fit_part_cached(arm, settings)[0] if s.link in self.chain.frames]
+        hand_spheres = [(HAND_PREFIX + s.link, s) for s in fit_part_cached(hand, settings)[0]]
+        links = [link for link, _ in spheres + hand_spheres]
+        self.frames_named = tuple(dict.fromkeys(links))
+        self.frame_of = np.array([self.frames_named.index(link) for link in links])
+        self.center_link_m = np.array([s.center_m for _, s in spheres + hand_spheres])
+        self.radius_m = np.array([s.radius_m for _, s in spheres + hand_spheres])
+        fixed = set(fixed_height_links(robot, side))
+        self.moving = np.array([link not in fixed for link in links])
+        arm_tree = arm.urdf.moving_bodies(arm.base_link)
+        flange = arm_tree[spec.arm.flange_link]
+        tree = dict(arm_tree)
+        for link, (body, parent) in hand.urdf.moving_bodies(hand.base_link).items():
+            tree[HAND_PREFIX + link] = flange if body == hand.base_link else (
+                HAND_PREFIX + body, flange[0] if parent == hand.base_link else HAND_PREFIX + str(parent))
+        on_hand = {link for link, _ in hand_spheres}
+        pairs = np.array([(i, j) for i, j in pairs_by_link(links, tree)
+                          if not (links[i] in on_hand and links[j] in on_hand)], dtype=np.int64).reshape(-1, 2)
+        self.q_lo = np.r_[arm.lower_rad, [j.lower_rad for j in self._hand_limits(hand)]]
+        self.q_hi = np.r_[arm.upper_rad, [j.upper_rad for j in self._hand_limits(hand)]]
+        self.n_arm = len(arm.joints)
+        self.pairs = pairs[self._apart_somewhere(pairs)]
+
+    @staticmethod
+    def _hand_limits(hand: Part) -> list[UrdfJoint]:
+        return [hand.urdf.joint(n) for n in hand.full_joint_names]
+
+    def centers_world(self, arm_q_rad: np.ndarray, hand_q_rad: np.ndarray) -> np.ndarray:
+        T = np.array(self.chain.world(np.asarray(arm_q_rad, float), np.asarray(hand_q_rad, float), self.frames_named))
+        R, p = T[self.frame_of, :3, :3], T[self.frame_of, :3, 3]
+        return np.einsum("nij,nj->ni", R, self.center_link_m) + p
 
 
 def box_sdf(c: np.ndarray, center: tuple[float, ...], half: tuple[float, ...]) -> np.ndarray:
@@ -116,8 +178,10 @@ class Clearance:
     check and of the pairs between arms, as the planners leave them out.
     """
 
-    def __init__(self) -> None:
-        self._sides = {s: _Side(s) for s in SIDES}
+    def __init__(self, robot: Robot | None = None) -> None:
+        """``robot``: a robot file's (None, or the project's own: the hand-placed spheres)."""
+        self._sides: dict[Side, _Spheres] = {s: _Side(s) if robot is None or robot.builtin else _FileSide(robot, s)
+                                             for s in SIDES}
 
     def measure(self, q_rad: Mapping[Side, ArmHandQ]) -> ClearanceResult:
         C = {s: self._sides[s].centers_world(*q_rad[s]) for s in SIDES}

@@ -51,11 +51,12 @@ from bunny.messages import (
     Side,
 )
 from bunny.robots.clearance import ArmHandQ, Clearance
+from bunny.robots.robotfile import load_robot
 from bunny.stat_names import ArmControlCounter, is_arm_clamp, per_side
 from bunny_services.registry import PIPELINE
 from bunny_services.tools.episodes.report import episode_row
 from bunny_services.tools.testing import free_tcp_port
-from bunny_services.tools.up import RestartPolicy, Supervisor, stack
+from bunny_services.tools.up import RestartPolicy, Supervisor, robot_arg, stack
 from bunny_services.tools.visionpro_sim.config import SimulatorConfig
 from bunny_services.tools.visionpro_sim.scripts import Script
 from bunny_services.tools.visionpro_sim.simulator import ScriptedSource, Simulator
@@ -142,8 +143,9 @@ class EvalError(BunnyError, RuntimeError):
 class Pipeline:
     """The services of one system as processes, the operator behind a simulated Vision Pro."""
 
-    def __init__(self, system: str, out_dir: Path, *, codegen: bool) -> None:
+    def __init__(self, system: str, out_dir: Path, *, codegen: bool, robot: str | None = None) -> None:
         self.system = system
+        self.robot = robot
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.operator = ScriptedOperator()
         live = Script("operator", "the scripted task operator", math.inf, self.operator.at)
@@ -158,7 +160,7 @@ class Pipeline:
             "pose-bridge": [f"port={sim_cfg.port}"],
         }
         quiet = {name: ["log_level=warning", *sets.get(name, [])] for name in SERVICES}  # warnings and errors only
-        self.supervisor = Supervisor(stack(self.endpoint, SERVICES, router=True, sets=quiet),
+        self.supervisor = Supervisor(stack(self.endpoint, SERVICES, router=True, sets=quiet, robot=robot),
                                      RestartPolicy(initial_s=0.5, max_s=2.0))
         self.trace = _Trace()
         self._world: World | None = None
@@ -271,30 +273,30 @@ class Pipeline:
             q = {s: list(v) for s, v in self.trace.q.items()}
         row = episode_row(Path(status.path))
         return TrialResult(task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len,
-                           row.delta_qpos_rad, clamped, holds, backoffs, min_clearance_m(q),
+                           row.delta_qpos_rad, clamped, holds, backoffs, min_clearance_m(q, robot=self.robot),
                            list(op.step_log), status.path)
 
 
 @functools.cache
-def _clearance() -> Clearance:  # one per process, built on first use (~2 s)
-    return Clearance()
+def _clearance(robot: str | None = None) -> Clearance:  # one per process and robot, built on first use (~2 s)
+    return Clearance(None if robot is None else load_robot(robot))
 
 
-def min_clearance_m(q: dict[Side, list[ArmHandQ]], every: int = 4) -> float:
+def min_clearance_m(q: dict[Side, list[ArmHandQ]], every: int = 4, robot: str | None = None) -> float:
     """The robot's least clearance over a trial's measured states (every ``every``-th of them)."""
     n = min(len(q["left"]), len(q["right"]))
-    return min((_clearance().measure({s: q[s][k] for s in SIDES}).min_m for k in range(0, n, every)),
+    return min((_clearance(robot).measure({s: q[s][k] for s in SIDES}).min_m for k in range(0, n, every)),
                default=math.inf)
 
 
 # ---------------------------------------------------------------------------- the suite
 def run(tasks: list[str], trials: int, seed: int, systems: list[str], out_dir: Path, *,
-        codegen: bool = True, quiet: bool = False) -> list[TrialResult]:
+        codegen: bool = True, quiet: bool = False, robot: str | None = None) -> list[TrialResult]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     results: list[TrialResult] = []
     for system in systems:
         say(f"[{system}] starting the pipeline ...")
-        with Pipeline(system, out_dir / system, codegen=codegen) as pipe:
+        with Pipeline(system, out_dir / system, codegen=codegen, robot=robot) as pipe:
             for name in tasks:
                 for k in range(trials):
                     r = pipe.trial(TASKS[name], seed + k)
@@ -352,11 +354,13 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="keep the recorded episodes here (default: a temp dir)")
     ap.add_argument("--no-codegen", action="store_true", help="arm-control without compiled solvers (no C build)")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
+    ap.add_argument("--robot", metavar="NAME_OR_FILE", help="the robot (default xarm7-ability; bunny robots list): "
+                    "the scripted operator's grasps are the Ability hand's")
     args = ap.parse_args(argv)
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="bunny-eval-"))
     try:
         results = run(args.tasks, args.trials, args.seed, args.systems, out_dir, codegen=not args.no_codegen,
-                      quiet=args.json)
+                      quiet=args.json, robot=robot_arg(args.robot))
     finally:
         if args.out is None:
             shutil.rmtree(out_dir, ignore_errors=True)
