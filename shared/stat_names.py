@@ -53,6 +53,8 @@ class ArmControlGauge(StrEnum):
     SIGMA_MIN = "sigma_min"
     #: 1 once the arm runs its compiled solver (a new robot's compile in the background for minutes).
     SOLVER_COMPILED = "solver_compiled"
+    #: 1 while its compiled solver is being built in the background (the uncompiled one runs).
+    SOLVER_BUILDING = "solver_building"
 
 
 class HandRetargetGauge(StrEnum):

@@ -98,6 +98,20 @@ class Trace:
         with self.lock:
             self.stats[r.msg.service] = r.msg
 
+    def start_window(self) -> None:
+        """Forget the poses so far: what is measured from now on is the timed window's."""
+        with self.lock:
+            self.frame_rx_ns.clear()
+            for stage in (self.applied_ns, self.command_ns):
+                for seqs in stage.values():
+                    seqs.clear()
+
+    def arm_solvers_building(self) -> bool:
+        """arm-control builds its compiled solvers in the background (a robot's first run on a machine)."""
+        with self.lock:
+            st = self.stats.get("arm-control")
+            return st is not None and any(st.gauges.get(per_side(s, ArmGauge.SOLVER_BUILDING), 0.0) for s in SIDES)
+
     def running(self) -> set[str]:
         """The services whose latest stats say they are running (or degraded, working)."""
         with self.lock:
@@ -164,7 +178,7 @@ def _pct(xs: list[float], q: float) -> float | None:
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         sets: dict[str, list[str]] | None = None, realtime: bool = False,
         topology: Topology = "direct", colocate: Sequence[str] = CONTROL_PATH,
-        robot: str | None = None) -> dict[str, Any]:
+        robot: str | None = None, build_wait_s: float = 600.0) -> dict[str, Any]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
@@ -219,11 +233,23 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
             if missing := wanted - trace.running():
                 raise StartupError(f"not running after {summary['startup_s']} s: {', '.join(sorted(missing))}")
             say(f"alive after {summary['startup_s']} s: {', '.join(sorted(alive))}")
+            # A robot's first run on a machine: arm-control compiles its solvers (minutes) while the
+            # uncompiled ones run, too slowly to keep up; the teleoperation window waits for them.
+            t_build, said = time.monotonic(), 0.0
+            while trace.arm_solvers_building() and time.monotonic() - t_build < build_wait_s:
+                if time.monotonic() - said >= 30:
+                    said = time.monotonic()
+                    say(f"arm-control compiles its solvers for this robot (once per machine): "
+                        f"{time.monotonic() - t_build:.0f} s so far ...")
+                sup.poll()
+                time.sleep(0.5)
+            summary["solver_build_wait_s"] = round(time.monotonic() - t_build, 1)
             status = bus.request(keys.EPISODE_RPC,
                                  EpisodeRequest(action="start", task=f"demo-{script}", operator="visionpro-sim"),
                                  timeout_s=5)
             say(f"recording {status.path}; operator script '{script}' for {duration_s:g} s ...")
             cpu0 = {name: _cpu_s(pid) for name, pid in sup.pids().items()}
+            trace.start_window()  # latencies of the timed window only (not of start-up or a solver build)
             t0, window_start_ns = time.monotonic(), time.time_ns()
             while time.monotonic() - t0 < duration_s:
                 sup.poll()
@@ -378,9 +404,11 @@ def _print(s: dict[str, Any]) -> None:
     for svc, sides in s["solver_ms"].items():
         print(f"solver {svc:<14} " + ", ".join(f"{side} p50 {_fmt(v[0], ' ms')} p99 {_fmt(v[1], ' ms')}"
                                               for side, v in sides.items()))
+    if s.get("solver_build_wait_s", 0) >= 1:
+        print(f"solvers           waited {s['solver_build_wait_s']:.0f} s for arm-control's first build of its solvers")
     if not all(s.get("solver_compiled", {}).values()):
-        print("solvers           arm-control ran its uncompiled solvers: the first run of a robot on a machine "
-              "compiles them in the background (minutes; ~4 for a robot file's); run again")
+        print("solvers           arm-control ran its uncompiled solvers (codegen off, no compiler, or a build "
+              "still running past --build-wait)")
     for side, t in s["tracking"].items():
         print(f"arm {side:<5} tracking  position error {_fmt(t['pos_err_mm'], ' mm')}, "
               f"rotation {_fmt(t['rot_err_deg'], '°')}, "
@@ -424,10 +452,12 @@ def cli(argv: list[str] | None = None) -> int:
                              f"default {','.join(CONTROL_PATH)}; none: each alone)")
     parser.add_argument("--robot", metavar="NAME_OR_FILE", help=f"the robot (default {DEFAULT_ROBOT}; bunny robots "
                         "list); services that run the default robot only are left out (the haptics-driver)")
+    parser.add_argument("--build-wait", type=float, default=600.0, metavar="S",
+                        help="wait up to this long for arm-control's first build of its solvers (default 600 s)")
     args = parser.parse_args(argv)
     summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for),
                   realtime=args.realtime, topology=args.topology, colocate=colocate_arg(args.colocate),
-                  robot=robot_arg(args.robot))
+                  robot=robot_arg(args.robot), build_wait_s=args.build_wait)
     if args.json:
         print(json.dumps(summary, default=str))
     else:
