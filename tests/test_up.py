@@ -245,16 +245,12 @@ def test_another_robot_goes_to_every_service_that_runs_it_and_the_others_are_lef
 
 
 def test_the_registry_says_which_services_run_any_robot_as_their_classes_do() -> None:
-    import importlib
-
-    from bunny.service import Service
     from bunny_services.registry import SERVICES
+    from bunny_services.tools.group import service_class
 
     for info in SERVICES:
-        module = importlib.import_module(info.module)
-        (cls,) = {v for v in vars(module).values() if isinstance(v, type) and issubclass(v, Service)
-                  and v is not Service and v.__module__ == info.module}
-        assert cls.runs_any_robot == info.any_robot, info.name
+        if info.name != "router":  # (it knows nothing of the robot, and no group takes it)
+            assert service_class(info.name).runs_any_robot == info.any_robot, info.name
 
 
 def test_bunny_up_refuses_a_robot_that_does_not_load_before_anything_starts(tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -262,3 +258,19 @@ def test_bunny_up_refuses_a_robot_that_does_not_load_before_anything_starts(tmp_
     bad.write_text("format: 1\nname: bad\n")
     with pytest.raises(SystemExit, match=r"--robot .*bad.yaml: .*arm: Field required"):
         up_cli(["--robot", str(bad)])
+
+
+def test_per_service_flags_are_split_by_one_rule_for_up_demo_and_group() -> None:
+    from bunny.service import ConfigError
+    from bunny_services.tools.group import cli as group_cli
+    from bunny_services.tools.up import by_service, parse_sets
+
+    assert by_service(["arm-control:solver.codegen=false", "recorder:a=1", "arm-control:b=2"], "--set-for",
+                      "KEY=VALUE") == {"arm-control": ["solver.codegen=false", "b=2"], "recorder": ["a=1"]}
+    for bad in ("arm-control", "arm-control:", ":a=1", "arm-control:codegen"):
+        with pytest.raises(ValueError, match="--set-for wants SERVICE:KEY=VALUE"):
+            by_service([bad], "--set-for", "KEY=VALUE")
+    with pytest.raises(SystemExit, match="--set-for wants SERVICE:KEY=VALUE"):  # bunny up, bunny demo
+        parse_sets(["arm-control"])
+    assert group_cli(["monitor", "--set-for", "monitor"]) == 2  # bunny group: a config error, exit 2
+    assert issubclass(ConfigError, ValueError)

@@ -19,6 +19,7 @@ from typing import Any
 from bunny import exitreport
 from bunny.service import ConfigError, Service, ServiceConfig, config_from_args, main_group
 from bunny_services.registry import BY_NAME
+from bunny_services.tools.up import by_service
 
 
 def service_class(name: str) -> type[Service[Any]]:
@@ -33,20 +34,13 @@ def service_class(name: str) -> type[Service[Any]]:
     raise ConfigError(f"{info.module} defines no service named {name!r}")
 
 
-def _by_service(items: list[str], flag: str) -> dict[str, list[str]]:
-    out: dict[str, list[str]] = {}
-    for item in items:
-        name, sep, value = item.partition(":")
-        if not sep or not value:
-            raise ConfigError(f"{flag} wants SERVICE:VALUE, got {item!r}")
-        out.setdefault(name, []).append(value)
-    return out
-
-
 def members_from_args(args: argparse.Namespace) -> list[tuple[type[Service[Any]], ServiceConfig]]:
     names = [n for n in args.services.split(",") if n]
-    sets = _by_service(args.set_for, "--set-for")
-    files = _by_service(args.config_for, "--config-for")
+    try:
+        sets = by_service(args.set_for, "--set-for", "KEY=VALUE")
+        files = by_service(args.config_for, "--config-for", "FILE")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     for name in {*sets, *files} - set(names):
         raise ConfigError(f"--set-for/--config-for name {name!r}, which is not in the group {names}")
     members = []

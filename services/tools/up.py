@@ -315,15 +315,23 @@ def colocate_arg(text: str) -> list[str]:
     return [] if text.strip() == "none" else [n for n in text.split(",") if n]
 
 
+def by_service(items: Sequence[str], flag: str, value: str = "VALUE") -> dict[str, list[str]]:
+    """``SERVICE:<value>`` items (``--set-for``, ``--config-for``) by service; ValueError names the flag."""
+    out: dict[str, list[str]] = {}
+    for item in items:
+        name, sep, rest = item.partition(":")
+        if not sep or not name or not rest or (value == "KEY=VALUE" and "=" not in rest):
+            raise ValueError(f"{flag} wants SERVICE:{value}, got {item!r}")
+        out.setdefault(name, []).append(rest)
+    return out
+
+
 def parse_sets(items: Sequence[str]) -> dict[str, list[str]]:
     """``SERVICE:KEY=VALUE`` items (``--set-for``) by service."""
-    sets: dict[str, list[str]] = {}
-    for item in items:
-        name, sep, kv = item.partition(":")
-        if not sep or "=" not in kv:
-            raise SystemExit(f"--set-for wants SERVICE:KEY=VALUE, got {item!r}")
-        sets.setdefault(name, []).append(kv)
-    return sets
+    try:
+        return by_service(items, "--set-for", "KEY=VALUE")
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def cli(argv: list[str] | None = None) -> int:
