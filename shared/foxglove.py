@@ -37,7 +37,7 @@ from bunny.robots import (
     load_pinocchio,
     load_spheres,
 )
-from bunny.robots.robotfile import HAND_PREFIX, Robot
+from bunny.robots.robotfile import Robot
 
 TF_TOPIC = "/tf"
 SPHERES_TOPIC = "/scene/collision_spheres"
@@ -275,11 +275,10 @@ def _fit_spheres(side: Side, robot: Robot | None) -> dict[str, list[fm.SpherePri
     if robot is None or robot.builtin:
         spheres = [(s.link, s) for s in load_spheres("arm_hand", side)]
     else:  # fitted to the URDFs' collision geometry (cached: arm-control fitted them already)
-        from bunny.robots.spheregen import FitSettings, fit_part_cached
+        from bunny.robots.chain import ArmHandChain
 
-        settings = FitSettings(margin_m=robot.spec.spheres.margin_m, max_per_link=robot.spec.spheres.max_per_link)
-        spheres = [(s.link, s) for s in fit_part_cached(robot.arm[side], settings)[0]]
-        spheres += [(HAND_PREFIX + s.link, s) for s in fit_part_cached(robot.hands[side], settings)[0]]
+        arm, hand = ArmHandChain(robot, side).spheres()
+        spheres = arm + hand
     for link, s in spheres:
         d = 2 * s.radius_m
         by_link.setdefault(link, []).append(fm.SpherePrimitive(

@@ -16,9 +16,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bunny.messages import InitMode
+from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.service import ServiceConfig
-
-XARM7_V_MAX = [0.8, 0.8, 0.8, 0.8, 1.0, 1.0, 1.5]  # rad/s, the public Bunny client's caps
 
 
 class _Strict(BaseModel):
@@ -75,8 +74,8 @@ class Safety(_Strict):
     sigma_floor: float = Field(default=0.02, ge=0, description="hard floor on σ_min(J) when the singularity term is on")
     v_max_rad_s: list[float] | None = Field(
         default=None, min_length=6, max_length=7, description="per-joint speed cap [rad/s]: |Δq| ≤ v_max·dt each "
-        f"tick (None: the robot's: the project's {XARM7_V_MAX}, the public Bunny client's; another robot's "
-        "robot file velocity limits)")
+        f"tick (None: the robot's: the project's {list(XARM7_TELEOP_V_MAX_RAD_S)}, the public Bunny client's; "
+        "another robot's robot file velocity limits)")
     dt_s: float = Field(default=1 / 90, gt=0, le=0.1, description="nominal tick [s] (one hand-tracking frame)")
     dt_max_s: float = Field(default=1 / 30, gt=0, le=0.2, description="a longer gap between frames "
                             "still moves only v_max·dt_max [s]")

@@ -22,12 +22,13 @@ import numpy as np
 
 from bunny.frames import rotation_angle, slerp
 from bunny.messages import Side
+from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.robots.robotfile import load_robot
 from bunny.robots.spheres import STRUCTURAL_PAIR_M
 from bunny.service import DEFAULT_ROBOT
 
 from .checks import Measure
-from .config import XARM7_V_MAX, ArmControlConfig, SolverConfig, Terms
+from .config import ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
     ArmKinematics,
     ArmModel,
@@ -166,7 +167,7 @@ class ArmController:
         self.q_lo = m.q_min_rad + s.limit_inset_rad
         self.q_hi = m.q_max_rad - s.limit_inset_rad
         self.v_max = np.asarray(s.v_max_rad_s if s.v_max_rad_s is not None else
-                                (XARM7_V_MAX if config.robot == DEFAULT_ROBOT else m.v_limit_rad_s), float)
+                                (XARM7_TELEOP_V_MAX_RAD_S if config.robot == DEFAULT_ROBOT else m.v_limit_rad_s), float)
         if self.v_max.shape != (m.n_joints,):
             raise ValueError(f"safety.v_max_rad_s has {len(self.v_max)} values for the {m.n_joints} arm joints")
         sc = config.solver

@@ -28,7 +28,7 @@ import pinocchio as pin
 from bunny.messages import Side
 from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, load_pinocchio, load_spheres
 from bunny.robots import R_HANDBASE_EE as _R_HANDBASE_EE
-from bunny.robots.chain import fixed_height_links
+from bunny.robots.chain import T_world_root, fixed_height_links, joint_axis
 from bunny.robots.description import FIXED_HEIGHT_LINKS
 from bunny.robots.robotfile import Pose, Robot
 from bunny.robots.spheres import moving_body_parents, pairs_by_link
@@ -84,17 +84,12 @@ def _se3(M: pin.SE3) -> np.ndarray:
     return T
 
 
-_JOINT_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
-
-
 def _axis(model: pin.Model, jid: int, name: str) -> tuple[float, float, float]:
-    kind = model.joints[jid].shortname()
-    if kind in _JOINT_AXES:
-        return _JOINT_AXES[kind]
-    if kind == "JointModelRevoluteUnaligned":
-        a = model.joints[jid].extract().axis
-        return (float(a[0]), float(a[1]), float(a[2]))
-    raise ValueError(f"arm joint {name} is a {kind}: arm-control moves revolute joints only")
+    axis = joint_axis(model, jid)
+    if axis is None:
+        raise ValueError(f"arm joint {name} is a {model.joints[jid].shortname()}: arm-control moves revolute "
+                         "joints only")
+    return axis
 
 
 def robot_arm_model(robot: Robot, side: Side) -> ArmModel:
@@ -102,7 +97,7 @@ def robot_arm_model(robot: Robot, side: Side) -> ArmModel:
     joint axis, 6 or 7 joints), the ee frame from the flange, mount and the hand's operator frame, the
     collision spheres fitted to both URDFs (:mod:`bunny.robots.spheregen`, cached), the hand's rigid
     on the flange at its open pose, and the adjacency rule from the URDF's tree."""
-    from bunny.robots.spheregen import FitSettings, fit_part_cached
+    from bunny.robots.spheregen import fit_part_cached, fit_settings
 
     arm, hand, spec = robot.arm[side], robot.hands[side], robot.spec
     flange_link = spec.arm.flange_link
@@ -121,7 +116,7 @@ def robot_arm_model(robot: Robot, side: Side) -> ArmModel:
     tree = arm.urdf.moving_bodies(arm.base_link)
     hand_body = tree[flange_link][0]
     wrist_body = tree[hand_body][1] or hand_body
-    settings = FitSettings(margin_m=spec.spheres.margin_m, max_per_link=spec.spheres.max_per_link)
+    settings = fit_settings(robot)
     joint_of = {0: 0, **{jid: k + 1 for k, jid in enumerate(jids)}}
     spheres: list[ArmSphere] = []
     for s in fit_part_cached(arm, settings)[0]:
@@ -139,11 +134,7 @@ def robot_arm_model(robot: Robot, side: Side) -> ArmModel:
     for s in fit_part_cached(hand, settings)[0]:
         c = T_last_root @ hdata.oMf[hmodel.getFrameId(s.link)].homogeneous @ np.r_[s.center_m, 1.0]
         spheres.append(ArmSphere(s.link, len(jids), c[:3], s.radius_m, hand_body))
-    # The placement puts the arm's base link in the world; Pinocchio's universe is the URDF's root.
-    base_frame = model.frames[model.getFrameId(arm.base_link)]
-    if base_frame.parentJoint != 0:
-        raise ValueError(f"the arm's base link {arm.base_link} moves (a joint above it)")
-    T_world_base = spec.placement[side].matrix() @ np.linalg.inv(_se3(base_frame.placement))
+    T_world_base = T_world_root(robot, side, model)
     fixed = fixed_height_links(robot, side)
     body_tree = {**tree, **{link: tree[hand_body] for link in hand.urdf.links}}
     pairs = pairs_by_link([s.body for s in spheres], body_tree)

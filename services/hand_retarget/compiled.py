@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 
 from bunny.compiled import BuildError, CFunction, compile_cached
+from bunny.robots.chain import joint_axis
 
 if TYPE_CHECKING:
     from .optimizer import VectorRetargeter
@@ -31,11 +32,7 @@ log = logging.getLogger("bunny.hand-retarget")
 #: Bumped when what the generated function computes changes (part of the cache key).
 OBJECTIVE_VERSION = 3
 
-_AXES: dict[str, tuple[float, ...]] = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0),
-                                       "JointModelRZ": (0.0, 0.0, 1.0)}
-
-
-def _rotation(axis: tuple[float, ...], q: ca.SX) -> ca.SX:
+def _rotation(axis: tuple[float, float, float], q: ca.SX) -> ca.SX:
     """Rotation by ``q`` about a unit ``axis`` (Rodrigues)."""
     k = ca.DM(axis)
     K = ca.skew(k)
@@ -64,13 +61,10 @@ def objective_function(r: VectorRetargeter) -> ca.Function:
     R: list[ca.SX] = [ca.SX.eye(3)]
     p: list[ca.SX] = [ca.SX.zeros(3)]
     for j in range(1, m.njoints):
-        kind = m.joints[j].shortname()
-        if kind in _AXES:
-            axis = _AXES[kind]
-        elif kind == "JointModelRevoluteUnaligned":  # any other axis, as URDFs give (e.g. 0 0 -1)
-            axis = tuple(float(a) for a in m.joints[j].extract().axis)
-        else:
-            raise ValueError(f"joint {m.names[j]!r} is a {kind}: the compiled objective writes revolute joints only")
+        axis = joint_axis(m, j)  # (any direction a URDF gives, e.g. 0 0 -1)
+        if axis is None:
+            raise ValueError(f"joint {m.names[j]!r} is a {m.joints[j].shortname()}: the compiled objective writes "
+                             "revolute joints only")
         M = m.jointPlacements[j]
         parent = m.parents[j]
         R.append(R[parent] @ ca.DM(M.rotation) @ _rotation(axis, q[m.joints[j].idx_q]))

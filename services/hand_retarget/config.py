@@ -152,7 +152,7 @@ def hand_spec_from_robot(robot: Robot, side: Side) -> tuple[HandSpec, str]:
         name=f"{robot.name}_{side}", side=side,
         model=ModelSource(builtin="hand") if part.urdf_path is None else ModelSource(urdf=str(part.urdf_path)),
         active_joints=list(part.joint_names),
-        full_joints=[j.name for j in part.urdf.joints if j.movable],
+        full_joints=list(part.full_joint_names),
         passive_joints=[PassiveJoint(joint=m.joint, source=m.source, multiplier=m.multiplier, offset_rad=m.offset_rad,
                                      exact_law="ability_pip" if m.law == "ability_pip" else None)
                         for m in part.mimics],

@@ -12,7 +12,7 @@ from bunny import keys
 from bunny.bus import Bus, Received
 from bunny.messages import EpisodeRequest, EpisodeStatus, Message, ServiceStats
 from bunny.robots.robotfile import load_robot
-from bunny.service import DEFAULT_ROBOT, Service, main
+from bunny.service import Service, main
 from bunny_services.recorder.config import RecorderConfig
 from bunny_services.recorder.episodes import EpisodeManager
 from bunny_services.recorder.writer import Item, WriterSettings
@@ -33,7 +33,7 @@ class Recorder(Service[RecorderConfig]):
             queue_max_messages=c.queue_max_messages, queue_max_bytes=int(c.queue_max_mb * 2**20),
             drain_s=c.stop_drain_s, min_free_disk_bytes=int(c.min_free_disk_mb * 2**20),
             disk_check_period_s=c.disk_check_period_s, fsync=c.fsync, foxglove=c.foxglove,
-            viz_rate_hz=c.viz_rate_hz, robot=None if c.robot == DEFAULT_ROBOT else load_robot(c.robot))
+            viz_rate_hz=c.viz_rate_hz, robot=load_robot(c.robot))
         self._services_lock = threading.Lock()
         self._alive: dict[str, bool] = {}
         self._stats: dict[str, ServiceStats] = {}

@@ -8,9 +8,9 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from bunny.messages import SIDES, Side, both_sides
+from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.service import ServiceConfig
 
-ARM_V_MAX_DEFAULT_RAD_S = [0.8, 0.8, 0.8, 0.8, 1.0, 1.0, 1.5]  # the public Bunny client's caps
 HAND_V_MAX_DEFAULT_RAD_S = 6.0
 XARM_MAX_SPEED_RAD_S = math.pi  # the real arm's limit (docs/robots.md): no cap may exceed it
 
@@ -26,7 +26,7 @@ class SafetyConfig(_Section):
         "a command stamped more than command_timeout_s + this ago, or this far ahead, is rejected"))
     arm_v_max_rad_s: list[float] | None = Field(
         default=None, min_length=6, max_length=7, description="Arm joint speed caps, wire order (None: the robot's; "
-        f"the project's robot: {ARM_V_MAX_DEFAULT_RAD_S}, the public Bunny client's)")
+        f"the project's robot: {list(XARM7_TELEOP_V_MAX_RAD_S)}, the public Bunny client's)")
     hand_v_max_rad_s: list[float] | None = Field(
         default=None, min_length=1, description="Active hand joints, wire order (None: the robot's; the "
         f"project's robot: {HAND_V_MAX_DEFAULT_RAD_S} each)")

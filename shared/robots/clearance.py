@@ -126,13 +126,10 @@ class _FileSide(_Spheres):
 
     def __init__(self, robot: Robot, side: Side) -> None:
         from .chain import ArmHandChain, fixed_height_links
-        from .spheregen import FitSettings, fit_part_cached
 
         arm, hand, spec = robot.arm[side], robot.hands[side], robot.spec
         self.chain = ArmHandChain(robot, side)
-        settings = FitSettings(margin_m=spec.spheres.margin_m, max_per_link=spec.spheres.max_per_link)
-        spheres = [(s.link, s) for s in fit_part_cached(arm, settings)[0] if s.link in self.chain.frames]
-        hand_spheres = [(HAND_PREFIX + s.link, s) for s in fit_part_cached(hand, settings)[0]]
+        spheres, hand_spheres = self.chain.spheres()
         links = [link for link, _ in spheres + hand_spheres]
         self.frames_named = tuple(dict.fromkeys(links))
         self.frame_of = np.array([self.frames_named.index(link) for link in links])

@@ -317,6 +317,9 @@ XARM7_KP: tuple[float, ...] = (2000.0, 2000.0, 1500.0, 1500.0, 800.0, 800.0, 400
 XARM7_DAMPING: tuple[float, ...] = (80.0, 80.0, 60.0, 60.0, 30.0, 30.0, 15.0)
 XARM7_EFFORT_NM: tuple[float, ...] = (50.0, 50.0, 32.0, 32.0, 32.0, 20.0, 20.0)  # estimates
 XARM7_MAX_SPEED_RAD_S = math.pi  # 180 deg/s
+#: The teleoperation speed caps of the public Bunny client (rad/s, joint1..joint7): arm-control plans
+#: within them and robot-driver enforces them, for the project's robot.
+XARM7_TELEOP_V_MAX_RAD_S: tuple[float, ...] = (0.8, 0.8, 0.8, 0.8, 1.0, 1.0, 1.5)
 XARM7_ARMATURE_KGM2 = 0.1
 
 

@@ -25,7 +25,7 @@ from bunny.messages import SIDES, Side
 from bunny.workcell import TASK_AREA_M
 
 from .robotfile import Part, Robot, RobotFileError, load_robot, shipped_robots
-from .spheregen import FitSettings, SphereFitError, fit_part_cached
+from .spheregen import FitSettings, SphereFitError, fit_part_cached, fit_settings
 
 #: How far the IK may end from a grid point and still count it reached.
 REACH_TOLERANCE_M = 0.01
@@ -230,7 +230,7 @@ def check(robot: Robot, spheres: bool = True, reach: bool = True) -> CheckReport
                                 f"robot/human {ratio:.2f}: the retargeted hand may not open or close fully")
         out.parts[f"hand {side}"] = table
     if spheres:
-        settings = FitSettings(margin_m=spec.spheres.margin_m, max_per_link=spec.spheres.max_per_link)
+        settings = fit_settings(robot)
         parts = [("arm", robot.arm["right"])] + [(f"hand {s}", robot.hands[s]) for s in SIDES]
         for label, part in parts:
             try:

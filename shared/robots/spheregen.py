@@ -34,7 +34,7 @@ import yaml
 
 from bunny.errors import BunnyError, InternalError
 
-from .robotfile import Part
+from .robotfile import Part, Robot
 from .spheres import Sphere
 
 #: Bumped when the algorithm changes what it outputs (part of the cache key).
@@ -396,6 +396,11 @@ def fit_urdf_cached(urdf: Path, settings: FitSettings = FitSettings(),
     return spheres, fits, False
 
 
+def fit_settings(robot: Robot) -> FitSettings:
+    """The fit a robot file asks for (its ``spheres`` section)."""
+    return FitSettings(margin_m=robot.spec.spheres.margin_m, max_per_link=robot.spec.spheres.max_per_link)
+
+
 def fit_part_cached(part: Part, settings: FitSettings = FitSettings(),
                     cache_dir: Path | None = None) -> tuple[list[Sphere], list[LinkFit], bool]:
     """:func:`fit_urdf_cached` of a robot file's arm or hand; a builtin model's generated URDF is
@@ -424,4 +429,4 @@ def spheres_yaml(spheres: list[Sphere], decimals: int = 4) -> dict[str, list[dic
 
 
 __all__ = ["FitSettings", "LinkFit", "SphereFitError", "collision_pieces", "content_key", "fit_link",
-           "fit_part_cached", "fit_urdf", "fit_urdf_cached", "measure", "spheres_yaml"]
+           "fit_part_cached", "fit_settings", "fit_urdf", "fit_urdf_cached", "measure", "spheres_yaml"]

@@ -18,11 +18,12 @@ import numpy as np
 
 from bunny.errors import BunnyError
 from bunny.messages import Side
+from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.robots.robotfile import Robot
 from bunny.service import DEFAULT_ROBOT
 from bunny.workcell import Layout
 
-from ..config import ARM_V_MAX_DEFAULT_RAD_S, HAND_V_MAX_DEFAULT_RAD_S, RobotDriverConfig
+from ..config import HAND_V_MAX_DEFAULT_RAD_S, RobotDriverConfig
 from ..safety import JointLimits
 
 
@@ -110,7 +111,7 @@ def speed_caps(config: RobotDriverConfig, robot: Robot) -> tuple[np.ndarray, np.
     s = config.safety
     default = robot.name == DEFAULT_ROBOT
     arm = s.arm_v_max_rad_s if s.arm_v_max_rad_s is not None else (
-        ARM_V_MAX_DEFAULT_RAD_S if default else [j.velocity_rad_s for j in robot.arm["right"].joints])
+        XARM7_TELEOP_V_MAX_RAD_S if default else [j.velocity_rad_s for j in robot.arm["right"].joints])
     hand = s.hand_v_max_rad_s if s.hand_v_max_rad_s is not None else (
         [HAND_V_MAX_DEFAULT_RAD_S] * len(robot.hands["right"].joints) if default
         else [j.velocity_rad_s for j in robot.hands["right"].joints])
