@@ -24,6 +24,7 @@ from bunny.human_hand import joint_poses, open_hand
 from bunny.messages import SIDES, Side
 from bunny.workcell import TASK_AREA_M
 
+from . import chain
 from .robotfile import Part, Robot, RobotFileError, load_robot, shipped_robots
 from .spheregen import FitSettings, SphereFitError, fit_part_cached, fit_settings
 
@@ -150,8 +151,8 @@ def arm_reach(robot: Robot, side: Side, grid: np.ndarray, seeds: int = 4, iterat
     hand = model.addFrame(pin.Frame("bunny_grasp_centre", fr.parentJoint, flange, fr.placement * T_flange_grasp,
                                     pin.FrameType.OP_FRAME))
     data = model.createData()
-    T_world_base = spec.placement[side].matrix()
-    R_wb, p_wb = T_world_base[:3, :3], T_world_base[:3, 3]
+    T_world_root = chain.T_world_root(robot, side, model)  # (the placement is the base link's)
+    R_wb, p_wb = T_world_root[:3, :3], T_world_root[:3, 3]
     idx = [model.idx_qs[model.getJointId(n)] for n in part.joint_names]
     lo, hi = part.lower_rad, part.upper_rad
     rng = rng if rng is not None else np.random.default_rng(0)
