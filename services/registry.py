@@ -36,7 +36,7 @@ SERVICES: tuple[ServiceInfo, ...] = (
     ServiceInfo("pose-bridge", "bunny_services.pose_bridge.service",
                 "Vision Pro hand tracking (gRPC) -> hand frames on the bus", realtime_priority=20),
     ServiceInfo("haptics-driver", "bunny_services.haptics_driver.service",
-                "touch readings -> vibration PWM over serial to the glove", realtime_priority=15, any_robot=False),
+                "touch readings -> vibration PWM over serial to the glove", realtime_priority=15),
     ServiceInfo("recorder", "bunny_services.recorder.service", "every stream -> MCAP episodes that open in Foxglove"),
     ServiceInfo("monitor", "bunny_services.monitor.service",
                 "which services are alive, their state, counters and loop timing", pipeline=False),

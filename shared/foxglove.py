@@ -37,7 +37,7 @@ from bunny.robots import (
     load_pinocchio,
     load_spheres,
 )
-from bunny.robots.robotfile import Robot
+from bunny.robots.robotfile import HAND_PREFIX, Robot
 
 TF_TOPIC = "/tf"
 SPHERES_TOPIC = "/scene/collision_spheres"
@@ -272,13 +272,14 @@ def _spheres_by_link(side: Side, robot: Robot | None = None) -> dict[str, list[f
 
 def _fit_spheres(side: Side, robot: Robot | None) -> dict[str, list[fm.SpherePrimitive]]:
     by_link: dict[str, list[fm.SpherePrimitive]] = {}
-    if robot is None or robot.builtin:
+    if robot is None or robot.placed_spheres:
         spheres = [(s.link, s) for s in load_spheres("arm_hand", side)]
     else:  # fitted to the URDFs' collision geometry (cached: arm-control fitted them already)
         from bunny.robots.chain import ArmHandChain
 
         arm, hand = ArmHandChain(robot, side).spheres()
-        spheres = arm + hand
+        # (the project's robot draws its frames as arm_hand names them: its hand links unprefixed)
+        spheres = arm + ([(link.removeprefix(HAND_PREFIX), s) for link, s in hand] if robot.builtin else hand)
     for link, s in spheres:
         d = 2 * s.radius_m
         by_link.setdefault(link, []).append(fm.SpherePrimitive(

@@ -18,7 +18,8 @@ import pytest
 from bunny import keys
 from bunny.messages import CalibrateRequest, HapticCommand, JointState, TactileFrame
 from bunny.robots import HAND_JOINT_NAMES
-from bunny.service import ServiceThread, load_config
+from bunny.robots.robotfile import load_robot
+from bunny.service import DEFAULT_ROBOT, ConfigError, ServiceThread, load_config
 from bunny_services.haptics_driver.calibration import (
     Baseline,
     CalibrationError,
@@ -26,6 +27,7 @@ from bunny_services.haptics_driver.calibration import (
     FingerGroup,
 )
 from bunny_services.haptics_driver.config import HapticsDriverConfig
+from bunny_services.haptics_driver.layout import hand_layout
 from bunny_services.haptics_driver.processing import (
     HapticProcessor,
     LowPass,
@@ -97,13 +99,11 @@ class SyntheticHand:
 
 
 def default_groups() -> tuple[FingerGroup, ...]:
-    cfg = HapticsDriverConfig()
-    return tuple(FingerGroup(g.name, tuple(J[j] for j in g.joints), tuple(g.sensors)) for g in cfg.calibration.groups)
+    return hand_layout(HapticsDriverConfig(), load_robot(DEFAULT_ROBOT), "right").groups
 
 
 def default_motor_map() -> MotorMap:
-    cfg = HapticsDriverConfig()
-    return MotorMap(tuple(m.name for m in cfg.motors), tuple(tuple(m.sensors) for m in cfg.motors))
+    return hand_layout(HapticsDriverConfig(), load_robot(DEFAULT_ROBOT), "right").motors
 
 
 def calibrate(hand: SyntheticHand, seconds: float = 6.0, rate_hz: float = 100.0) -> Baseline:
@@ -183,6 +183,47 @@ def test_motor_map_reduces_each_fingers_sensors() -> None:
     assert mean(v)[1] == pytest.approx(1.5)
     with pytest.raises(ValueError, match="subset"):
         MotorMap(("x",), ((30,),))
+    four = MotorMap(MOTORS, ((0,), (1,), (2,), (3,), ()), n_sensors=4)  # a four-fingered hand
+    assert four(np.array([1.0, 2.0, 3.0, 4.0])).tolist() == [1.0, 2.0, 3.0, 4.0, -np.inf]  # pinky: off
+
+
+def test_the_project_hands_glove_mapping_is_each_fingers_six_fsrs_and_its_joints() -> None:
+    """Derived from the robot file (each fingertip's finger: the sensors and actuated joints below
+    its first joint), the Ability hand's mapping is the paper's: six FSRs per finger to its motor."""
+    layout = hand_layout(HapticsDriverConfig(), load_robot(DEFAULT_ROBOT), "left")
+    assert layout.motors.names == MOTORS and (layout.n_sensors, layout.n_joints) == (30, 10)
+    assert [set(s) for s in layout.motors.sensors] == [
+        {i for i, f in enumerate(FINGER_OF_SENSOR) if f == m} for m in MOTORS]
+    joints = {g.name: [HAND_JOINT_NAMES[j] for j in g.joints] for g in layout.groups}
+    assert joints == {"thumb": ["thumb_q1", "thumb_q2"], "index": ["index_q1"], "middle": ["middle_q1"],
+                      "ring": ["ring_q1"], "pinky": ["pinky_q1"]}
+
+
+def test_a_hand_without_sensors_feels_at_its_fingertips_and_leaves_a_missing_fingers_motor_off(
+        tmp_path: Path) -> None:
+    """The LEAP hand (four fingers, no touch sensors): the simulation senses at its fingertips, one
+    per glove motor, and the pinky motor has no finger; a robot file may name its own mapping, and a
+    mapping that names what the hand lacks is an error with the file's line."""
+    import yaml
+    from robot_files import xarm7_leap
+
+    from bunny.robots.robotfile import RobotFileError
+
+    path = xarm7_leap(tmp_path)
+    layout = hand_layout(HapticsDriverConfig(), load_robot(path), "right")
+    assert layout.n_sensors == 4 and layout.unfed == ("pinky",)
+    assert layout.motors.sensors == ((0,), (1,), (2,), (3,), ())
+    assert [len(g.joints) for g in layout.groups] == [4, 4, 4, 4]  # each LEAP finger's four joints
+    data = yaml.safe_load(path.read_text())
+    data["hands"]["right"]["haptics"] = [{"finger": "pinky", "sensors": ["ring_tip_head"], "joints": ["8", "9"]}]
+    path.write_text(yaml.safe_dump(data))
+    layout = hand_layout(HapticsDriverConfig(), load_robot(path), "right")
+    assert layout.motors.sensors == ((), (), (), (), (3,)) and layout.groups[0].joints == (8, 9)
+    data["hands"]["right"]["haptics"][0]["sensors"] = ["pinky_tip"]
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(RobotFileError, match=r"xarm7_leap.yaml:\d+: hands.right.haptics\[0\].sensors\[0\]: "
+                                             r"'pinky_tip' is not a touch sensor"):
+        load_robot(path)
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -503,11 +544,15 @@ def test_service_can_start_from_the_saved_calibration(router: InProcessRouter, t
 
 
 def test_config_rejects_a_rate_below_100_hz_and_bad_sensor_indices() -> None:
-    from bunny.service import ConfigError
     with pytest.raises(ConfigError, match="greater than or equal to 100"):
         load_config(HapticsDriverConfig, environ={}, overrides=["rate_hz=50"])
-    with pytest.raises(ConfigError, match=r"0\.\.29"):
-        load_config(HapticsDriverConfig, environ={}, overrides=["motors=[{name: x, sensors: [30]}]"])
+    bad = load_config(HapticsDriverConfig, environ={}, overrides=["motors=[{name: x, sensors: [30]}]"])
+    with pytest.raises(ConfigError, match=r"0\.\.29"):  # checked against the robot's hand at start
+        hand_layout(bad, load_robot(DEFAULT_ROBOT), "right")
+    bad = load_config(HapticsDriverConfig, environ={}, overrides=[
+        "calibration.groups=[{name: g, joints: [index_q7], sensors: [0]}]"])
+    with pytest.raises(ConfigError, match="unknown joints"):
+        hand_layout(bad, load_robot(DEFAULT_ROBOT), "right")
 
 
 def test_service_subprocess_publishes_commands_and_exits_cleanly_on_sigterm(

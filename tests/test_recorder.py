@@ -430,6 +430,52 @@ def test_export_aligns_streams_on_the_10_hz_grid(sim_episode: Path, tmp_path: Pa
     assert np.linalg.norm(points[0, 0, :3] - np.array([0.0, 0.4, 0.0])) < 1.5  # the left hand's FSR, in the world
 
 
+def test_export_names_another_robots_joints_and_places_its_sensors_from_its_file(tmp_path: Path) -> None:
+    """A session of a robot file's robot (the xArm7 with LEAP hands: 16 hand joints, touch at its four
+    fingertips) exports with that robot's joint names and the fingertips' world positions by its URDFs'
+    kinematics, the robot read from the recording; read as the project's robot, it is a clear error."""
+    import zarr
+    from robot_files import xarm7_leap
+
+    from bunny.robots.chain import ArmHandChain
+    from bunny.robots.robotfile import load_robot
+    from bunny_services.tools.episodes.export import ExportError
+
+    path = xarm7_leap(tmp_path)
+    robot = load_robot(path)
+    n_hand = len(robot.hands["right"].full_joint_names)
+    with InProcessRouter() as router:
+        cfg = RecorderConfig(bus=router.client_config(), instance="t", output_dir=str(tmp_path / "rec"),
+                             min_free_disk_mb=1, robot=str(path))
+        with ServiceThread(Recorder, cfg) as svc:
+            bus = router.client("sim")
+            st = request(bus, "start", task="leap")
+            pubs = {t: bus.publisher(t) for t in (keys.JOINT_STATE(side="right"), keys.TACTILE(side="right"))}
+            wait_for(lambda: all(p.has_subscribers for p in pubs.values()), what="recorder subscriptions")
+            for i in range(101):
+                t_ns = T0_NS + i * STEP_NS
+                q, qh = np.full(7, 0.1), np.full(n_hand, 0.2)
+                pubs[keys.JOINT_STATE(side="right")].put(JointState(
+                    side="right", stamp_ns=t_ns, seq=i, arm_q_rad=q, arm_dq_rad_s=np.zeros(7),
+                    arm_effort_nm=np.zeros(7), hand_q_rad=qh, hand_dq_rad_s=np.zeros(n_hand),
+                    hand_effort=np.zeros(n_hand)))
+                pubs[keys.TACTILE(side="right")].put(TactileFrame(side="right", stamp_ns=t_ns, seq=i,
+                                                                  fsr_counts=np.array([i, 0, 0, 0], np.uint16)))
+            writer = svc.service.episodes.episode.writer
+            wait_for(lambda: synthesised_written(writer) >= 202, timeout_s=20, what="every message written")
+            request(bus, "stop", success=True)
+    export_zarr([Path(st.path)], tmp_path / "d.zarr", images=False)
+    root = zarr.open_group(str(tmp_path / "d.zarr"), mode="r")
+    assert root.attrs["state_names"][:2] == ["right/joint1", "right/joint2"]
+    assert root.attrs["state_names"][7:] == [f"right/{n}" for n in robot.hands["right"].full_joint_names]
+    assert root.attrs["tactile"]["sites"] == [f"right/{t}" for t in robot.spec.hands["right"].fingertips]
+    chain = ArmHandChain(robot, "right")
+    tips = [T[:3, 3] for T in chain.world(np.full(7, 0.1), np.full(n_hand, 0.2), chain.sensor_frames)]
+    assert np.allclose(root["data/tactile_points"][0, :, :3], tips, atol=1e-5)
+    with pytest.raises(ExportError, match="4 touch sensors recorded on the right hand, the xarm7-ability robot has 30"):
+        export_zarr([Path(st.path)], tmp_path / "e.zarr", images=False, robot=load_robot("xarm7-ability"))
+
+
 def test_report_gives_table_3_metrics(sim_episode: Path) -> None:
     result = report([sim_episode])
     row = result["episodes"][0]

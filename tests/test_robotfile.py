@@ -304,11 +304,19 @@ def test_the_shipped_leap_hand_is_its_makers_with_its_licence() -> None:
 
 def test_a_service_that_does_not_read_robot_files_refuses_another_robot(tmp_path: Path,
                                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    """Rather than run the xArm7 while told to run another robot, it exits 2 before anything starts."""
-    from bunny.service import main
-    from bunny_services.haptics_driver.service import HapticsDriver
+    """Rather than run the xArm7 while told to run another robot, a service that knows only the
+    project's robot exits 2 before anything starts (every shipped service now reads robot files)."""
+    from bunny.service import Service, ServiceConfig, main
+    from bunny_services.registry import SERVICES
+    from bunny_services.tools.group import service_class
 
-    assert not HapticsDriver.runs_any_robot  # (the Ability hand's 30 FSRs to the glove's motors)
-    assert main(HapticsDriver, ["--robot", str(user_robot(tmp_path)), "--print-config"]) == 2
-    assert "haptics-driver runs the xarm7-ability robot only (it does not read robot files yet)" in \
+    class FixedRobot(Service[ServiceConfig]):
+        name = "fixed-robot"
+        config_model = ServiceConfig
+
+    assert main(FixedRobot, ["--robot", str(user_robot(tmp_path)), "--print-config"]) == 2
+    assert "fixed-robot runs the xarm7-ability robot only (it does not read robot files yet)" in \
         capsys.readouterr().err
+    assert all(service_class(s.name).runs_any_robot for s in SERVICES if s.name != "router")
+
+

@@ -10,12 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from robot_files import xarm7_leap
 from test_robot_driver_sim import contacts_of, solve_ik
 
 from bunny.frames import world_wrist_from_avp_anchor
 from bunny.human_hand import THUMB
 from bunny.messages import SIDES
 from bunny.robots import R_HANDBASE_EE
+from bunny.robots.robotfile import load_robot
 from bunny.workcell import BIN_HALF_M, HAND_FRICTION, OBJECTS, TOY, full_layout
 from bunny_services.robot_driver.config import RobotDriverConfig
 from bunny_services.robot_driver.drivers.base import SideTargets
@@ -24,11 +26,13 @@ from bunny_services.tools.eval.operator import R_PALM_IN, REST, ScriptedOperator
 from bunny_services.tools.eval.suite import (
     CUP_GRASP_M,
     CUP_HALF_HEIGHT_M,
+    GRIP,
     HOLD_BIN_M,
     POUR_TILT_RAD,
     TASKS,
     TOY_GRASP_M,
     TOY_HALF_HEIGHT_M,
+    Grasp,
 )
 from bunny_services.tools.visionpro_sim.scripts import PALM_DOWN
 
@@ -116,6 +120,38 @@ def test_the_hand_comes_down_beside_the_toy_and_slides_in_sideways_palm_in_with_
         assert np.all(goals[n].fingers[1:] < 0.05) and goals[n].fingers[THUMB, 1] > np.radians(80), n
     grip = goals["grasp"].fingers
     assert np.all(grip[1:, 0] > np.radians(30)) and grip[THUMB, 0] > np.radians(45)  # fingers and thumb close
+
+
+def test_a_robot_files_grasp_places_the_hand_and_shapes_the_grip_per_hand(tmp_path: Path) -> None:
+    """The project's robot file names no grasp and gets the Ability hand's; another hand's file moves
+    the grasp pose (depth along the fingers, gap off the palm, height) and the operator's fingers,
+    and the success check knows where that hand holds the toy."""
+    assert np.allclose(Grasp.of(load_robot("xarm7-ability")).toy_m, TOY_GRASP_M)
+    assert np.allclose(Grasp.of(load_robot("xarm7-ability")).grip, GRIP)
+    import yaml
+
+    path = xarm7_leap(tmp_path)
+    data = yaml.safe_load(path.read_text())
+    data["hands"]["right"]["grasp"] = {"depth_m": 0.115, "palm_gap_m": 0.039, "height_m": 0.08, "approach_m": 0.06,
+                                       "approach_thumb_deg": [0, 0, 0, 0]}
+    path.write_text(yaml.safe_dump(data))
+    leap = Grasp.of(load_robot(path))
+    assert np.all(leap.approach[THUMB] == 0.0)  # its thumb comes in the palm's plane
+    assert np.allclose(leap.grip, GRIP)  # what the file leaves out is the default
+    layout = TASKS["pick-place"].layout_for(0)
+    toy = layout["toy"][0]
+    w = _world(0.0, {s: _pose(HOME_EE[s]) for s in SIDES}, layout)
+    steps = {s.name: s for s in TASKS["pick-place"].steps(leap)}
+    at = steps["approach"].goals(w)["right"]
+    assert np.allclose(at.p_m - toy, [-0.115, -(TOY.body_radius_m + 0.039), 0.08 - TOY_HALF_HEIGHT_M])
+    assert np.allclose(steps["descend"].goals(w)["right"].p_m - at.p_m, [-0.02, -0.06, 0.0])
+    bin_p = layout["bin"][0]
+    inside = {**layout, "toy": (bin_p + np.array([0.0, 0.0, 0.01 + TOY_HALF_HEIGHT_M]), layout["toy"][1])}
+    held = {**{s: _pose(HOME_EE[s]) for s in SIDES}, "right": _pose(inside["toy"][0] + leap.toy_m)}
+    start = _world(0.0, {s: _pose(HOME_EE[s]) for s in SIDES}, layout)
+    assert not TASKS["pick-place"].success(_world(1.0, held, inside), start, leap)  # still in the LEAP hand
+    let_go = {**held, "right": _pose(inside["toy"][0] + leap.toy_m + [0.0, -0.07, 0.0])}
+    assert TASKS["pick-place"].success(_world(1.0, let_go, inside), start, leap)
 
 
 def test_toy_in_bin_needs_the_toy_inside_resting_and_let_go() -> None:

@@ -151,12 +151,12 @@ def load_arm_model(side: Side, *, robot: Robot | None = None, finger_stride: int
                    palm_spheres: bool = True, finger_spheres: bool = True) -> ArmModel:
     """The arm (+ rigid hand envelope) of ``side``, joints mapped by name from Pinocchio: the
     project's xArm7 + Ability (``robot`` None, or builtin arm and hands: the hand-placed spheres),
-    else :func:`robot_arm_model`.
+    else (or when its robot file asks for fitted spheres) :func:`robot_arm_model`.
 
     ``finger_stride``: keep every n-th finger sphere (plus the tip), inflated by ``finger_inflate_m``
     so the kept ones still cover the finger capsule.
     """
-    if robot is not None and not _is_project_robot(robot):
+    if robot is not None and (not _is_project_robot(robot) or not robot.placed_spheres):
         return robot_arm_model(robot, side)
     model = load_pinocchio("arm_hand", side)
     data = model.createData()
@@ -353,8 +353,10 @@ def enclosing_clusters(centers: np.ndarray, radii: np.ndarray, k: int) -> tuple[
     return np.array(out_c), np.array(out_r)
 
 
-#: Coarse spheres per moving body of a robot file's arm (its hand counts as its flange's body).
-COARSE_LINK_SPHERES, COARSE_HAND_SPHERES = 3, 8
+#: Coarse spheres per moving body of a robot file's arm (its hand counts as its flange's body). With
+#: 8 on the hand, the LEAP hand's clusters stood 2.6 cm proud of its fitted spheres: on a UR5e, whose
+#: wrist_1 is always near the hand, their hinge never let go and held the hand 10° off its target.
+COARSE_LINK_SPHERES, COARSE_HAND_SPHERES = 3, 16
 #: Coarse spheres per moving body for the optimiser (the hand and its fingers count as link7).
 DEFAULT_COARSE_SPHERES: dict[str, int] = {
     "link_base": 2, "link1": 3, "link2": 2, "link3": 2, "link4": 3, "link5": 2, "link6": 2, "link7": 5,

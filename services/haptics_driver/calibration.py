@@ -36,7 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bunny.errors import BunnyError
 
-N_SENSORS = 30
+#: The Ability hand's FSRs (the default hand's sensor count).
+ABILITY_SENSORS = 30
 FILE_VERSION = 1
 
 
@@ -97,14 +98,14 @@ class _GroupModel:
 class CalibrationRecorder:
     """Collects no-contact (joint positions, FSR counts) samples and fits a :class:`Baseline`."""
 
-    def __init__(self, groups: tuple[FingerGroup, ...], n_joints: int) -> None:
+    def __init__(self, groups: tuple[FingerGroup, ...], n_joints: int, n_sensors: int = ABILITY_SENSORS) -> None:
         sensors = [s for g in groups for s in g.sensors]
-        if len(set(sensors)) != len(sensors) or not all(0 <= s < N_SENSORS for s in sensors):
-            raise CalibrationError(f"groups must use distinct sensors 0..{N_SENSORS - 1}: {sensors}")
+        if len(set(sensors)) != len(sensors) or not all(0 <= s < n_sensors for s in sensors):
+            raise CalibrationError(f"groups must use distinct sensors 0..{n_sensors - 1}: {sensors}")
         if not all(0 <= j < n_joints for g in groups for j in g.joints):
             raise CalibrationError(f"group joints must be in 0..{n_joints - 1}")
         self.groups = groups
-        self.n_joints = n_joints
+        self.n_joints, self.n_sensors = n_joints, n_sensors
         self._q: list[np.ndarray] = []
         self._fsr: list[np.ndarray] = []
 
@@ -114,8 +115,9 @@ class CalibrationRecorder:
     def add(self, q_rad: np.ndarray, fsr_counts: np.ndarray) -> None:
         q = np.asarray(q_rad, dtype=np.float64)
         fsr = np.asarray(fsr_counts, dtype=np.float64)
-        if q.shape != (self.n_joints,) or fsr.shape != (N_SENSORS,):
-            raise CalibrationError(f"sample shapes {q.shape}, {fsr.shape}; want ({self.n_joints},), ({N_SENSORS},)")
+        if q.shape != (self.n_joints,) or fsr.shape != (self.n_sensors,):
+            raise CalibrationError(f"sample shapes {q.shape}, {fsr.shape}; "
+                                   f"want ({self.n_joints},), ({self.n_sensors},)")
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(fsr))):
             raise CalibrationError("sample holds NaN or inf")
         self._q.append(q)
@@ -129,7 +131,7 @@ class CalibrationRecorder:
         q_all = np.stack(self._q)
         fsr_all = np.stack(self._fsr)
         models = []
-        noise = np.zeros(N_SENSORS)
+        noise = np.zeros(self.n_sensors)
         for g in self.groups:
             q = q_all[:, list(g.joints)]
             fsr = fsr_all[:, list(g.sensors)]
@@ -154,6 +156,7 @@ class Baseline:
                  n_samples: int, n_joints: int, meta: dict[str, str] | None = None) -> None:
         self._models = models
         self.noise_counts = np.asarray(noise_counts, dtype=np.float64)
+        self.n_sensors = len(self.noise_counts)
         self.n_samples = n_samples
         self.n_joints = n_joints
         self.meta = dict(meta or {})
@@ -169,8 +172,8 @@ class Baseline:
         return m.centres_rad.min(axis=0), m.centres_rad.max(axis=0)
 
     def __call__(self, q_rad: np.ndarray) -> np.ndarray:
-        """Baseline counts (30,) at joint positions ``q_rad``; 0 for sensors in no group."""
-        out = np.zeros(N_SENSORS)
+        """Baseline counts (one per sensor) at joint positions ``q_rad``; 0 for sensors in no group."""
+        out = np.zeros(self.n_sensors)
         for m in self._models:
             out[m.sensor_idx] = m.evaluate(q_rad[m.joint_idx])  # type: ignore[attr-defined]
         return out
@@ -208,8 +211,8 @@ class Baseline:
                     or values.shape[1:] != (len(g.sensors),):
                 raise CalibrationError(f"{path}: group {g.name!r} has inconsistent shapes")
             models.append(_GroupModel(FingerGroup(g.name, tuple(g.joints), tuple(g.sensors)), centres, values))
-        if len(doc.noise_counts) != N_SENSORS:
-            raise CalibrationError(f"{path}: noise_counts must hold {N_SENSORS} values")
+        if not all(0 <= s < len(doc.noise_counts) for g in doc.groups for s in g.sensors):
+            raise CalibrationError(f"{path}: a group's sensors beyond the {len(doc.noise_counts)} of noise_counts")
         return cls(tuple(models), np.asarray(doc.noise_counts), n_samples=doc.n_samples,
                    n_joints=doc.n_joints, meta=doc.meta)
 

@@ -4,20 +4,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from bunny.messages import SIDES, Side, both_sides
-from bunny.robots import HAND_JOINT_NAMES
+from bunny.robots.robotfile import GLOVE_FINGERS
 from bunny.service import ServiceConfig
-
-#: Wire order of fsr_counts: six sensors per finger.
-FINGER_SENSORS = {
-    "index": list(range(0, 6)),
-    "middle": list(range(6, 12)),
-    "ring": list(range(12, 18)),
-    "pinky": list(range(18, 24)),
-    "thumb": list(range(24, 30)),
-}
 
 
 class _Strict(BaseModel):
@@ -26,12 +17,14 @@ class _Strict(BaseModel):
 
 class MotorConfig(_Strict):
     name: str
-    sensors: list[int] = Field(min_length=1, description="fsr_counts indices (wire order) felt by this motor")
+    sensors: list[int] | None = Field(default=None, description="Touch sensor indices (TactileFrame order) felt "
+                                      "by this motor; None: the robot file's for the finger of this name "
+                                      "(none: the motor stays off)")
 
 
 def _default_motors() -> list[MotorConfig]:
     # The firmware's pin order: thumb 3, index 5, middle 6, ring 9, pinky 10 (firmware/README.md).
-    return [MotorConfig(name=f, sensors=FINGER_SENSORS[f]) for f in ("thumb", "index", "middle", "ring", "pinky")]
+    return [MotorConfig(name=f) for f in GLOVE_FINGERS]
 
 
 class BoardConfig(_Strict):
@@ -42,23 +35,9 @@ class BoardConfig(_Strict):
 
 class GroupConfig(_Strict):
     name: str
-    joints: list[str] = Field(min_length=1, description="HAND_JOINT_NAMES the group's baseline depends on")
+    joints: list[str] = Field(min_length=1, description="Hand joints (the robot file's names) the group's "
+                              "baseline depends on")
     sensors: list[int] = Field(min_length=1)
-
-    @field_validator("joints")
-    @classmethod
-    def _known(cls, joints: list[str]) -> list[str]:
-        unknown = [j for j in joints if j not in HAND_JOINT_NAMES]
-        if unknown:
-            raise ValueError(f"unknown joints {unknown}; valid: {list(HAND_JOINT_NAMES)}")
-        return joints
-
-
-def _default_groups() -> list[GroupConfig]:
-    groups = [GroupConfig(name=f, joints=[f"{f}_q1"], sensors=FINGER_SENSORS[f])
-              for f in ("index", "middle", "ring", "pinky")]
-    groups.append(GroupConfig(name="thumb", joints=["thumb_q1", "thumb_q2"], sensors=FINGER_SENSORS["thumb"]))
-    return groups
 
 
 class CalibrationConfig(_Strict):
@@ -70,7 +49,8 @@ class CalibrationConfig(_Strict):
                               "move the fingers, touch nothing")
     min_samples: int = Field(default=50, ge=2, description="recording continues past duration_s until this many")
     bin_rad: float = Field(default=0.05, gt=0, description="cell size of the joint-space baseline table")
-    groups: list[GroupConfig] = Field(default_factory=_default_groups)
+    groups: list[GroupConfig] | None = Field(default=None, description="None: one per glove finger of the "
+                                             "robot file's haptics mapping")
 
 
 class ProcessingConfig(_Strict):
@@ -92,11 +72,3 @@ class HapticsDriverConfig(ServiceConfig):
     motors: list[MotorConfig] = Field(default_factory=_default_motors, min_length=1, max_length=16)
     processing: ProcessingConfig = Field(default_factory=ProcessingConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
-
-    @model_validator(mode="after")
-    def _sensors_in_range(self) -> HapticsDriverConfig:
-        items: list[MotorConfig | GroupConfig] = [*self.motors, *self.calibration.groups]
-        for item in items:
-            if not all(0 <= s < 30 for s in item.sensors):
-                raise ValueError(f"{item.name}: sensors must be in 0..29, got {item.sensors}")
-        return self

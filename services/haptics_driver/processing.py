@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from bunny_services.haptics_driver.calibration import N_SENSORS, Baseline
+from bunny_services.haptics_driver.calibration import ABILITY_SENSORS, Baseline
 
 PWM_MAX = 255
 #: floor() tolerance: an exactly representable quotient such as 51.0 must not become 50
@@ -80,12 +80,15 @@ class LowPass:
 
 @dataclass(frozen=True)
 class MotorMap:
-    """Which sensors (wire order) drive each motor, and how they combine."""
+    """Which sensors (wire order) drive each motor, and how they combine. A motor with no sensors (a
+    glove finger the robot hand lacks) stays off."""
 
     names: tuple[str, ...]
     sensors: tuple[tuple[int, ...], ...]
     reduce: Literal["max", "mean"] = "max"
+    n_sensors: int = ABILITY_SENSORS
     # precomputed in __post_init__ for the per-frame reduction
+    _fed: np.ndarray = field(init=False, repr=False, compare=False)
     _order: np.ndarray = field(init=False, repr=False, compare=False)
     _starts: np.ndarray = field(init=False, repr=False, compare=False)
     _sizes: np.ndarray = field(init=False, repr=False, compare=False)
@@ -94,11 +97,15 @@ class MotorMap:
         if len(self.names) != len(self.sensors) or not 1 <= len(self.names) <= 16:
             raise ValueError("one sensor list per motor, 1..16 motors")
         for name, s in zip(self.names, self.sensors, strict=True):
-            if not s or not all(0 <= i < N_SENSORS for i in s):
-                raise ValueError(f"motor {name!r}: sensors must be a non-empty subset of 0..{N_SENSORS - 1}")
+            if not all(0 <= i < self.n_sensors for i in s):
+                raise ValueError(f"motor {name!r}: sensors must be a subset of 0..{self.n_sensors - 1}")
+        fed = [k for k, s in enumerate(self.sensors) if s]
+        if not fed:
+            raise ValueError("no motor has a sensor")
         # One gather and one reduceat per frame instead of a Python loop over motors.
-        sizes = np.array([len(s) for s in self.sensors])
-        object.__setattr__(self, "_order", np.concatenate([np.array(s, dtype=np.intp) for s in self.sensors]))
+        sizes = np.array([len(self.sensors[k]) for k in fed])
+        object.__setattr__(self, "_fed", np.array(fed, dtype=np.intp))
+        object.__setattr__(self, "_order", np.concatenate([np.array(self.sensors[k], dtype=np.intp) for k in fed]))
         object.__setattr__(self, "_starts", np.concatenate([[0], np.cumsum(sizes)[:-1]]))
         object.__setattr__(self, "_sizes", sizes.astype(np.float64))
 
@@ -108,8 +115,14 @@ class MotorMap:
 
     def __call__(self, v: np.ndarray) -> np.ndarray:
         if self.reduce == "max":
-            return np.maximum.reduceat(v[self._order], self._starts)
-        return np.add.reduceat(v[self._order], self._starts) / self._sizes
+            fed = np.maximum.reduceat(v[self._order], self._starts)
+        else:
+            fed = np.add.reduceat(v[self._order], self._starts) / self._sizes
+        if len(fed) == len(self.names):
+            return fed
+        out = np.full(len(self.names), -np.inf)  # below any threshold: off
+        out[self._fed] = fed
+        return out
 
 
 @dataclass(frozen=True)

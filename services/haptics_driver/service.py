@@ -28,18 +28,14 @@ from bunny.messages import (
     Side,
     TactileFrame,
 )
-from bunny.robots import HAND_JOINT_NAMES
+from bunny.robots.robotfile import load_robot
 from bunny.service import Service, main
 from bunny.stat_names import HapticsGauge as Gauge
 from bunny.stat_names import per_side
-from bunny_services.haptics_driver.calibration import (
-    Baseline,
-    CalibrationError,
-    CalibrationRecorder,
-    FingerGroup,
-)
+from bunny_services.haptics_driver.calibration import Baseline, CalibrationError, CalibrationRecorder
 from bunny_services.haptics_driver.config import HapticsDriverConfig
-from bunny_services.haptics_driver.processing import HapticProcessor, MotorMap, ProcessingParams
+from bunny_services.haptics_driver.layout import HandLayout, hand_layout
+from bunny_services.haptics_driver.processing import HapticProcessor, ProcessingParams
 from bunny_services.haptics_driver.protocol import encode_set_pwm
 from bunny_services.haptics_driver.serial_link import SerialLink
 
@@ -49,6 +45,7 @@ class _Hand:
     """Everything about one side; guarded by ``lock`` (bus callbacks vs the loop vs requests)."""
 
     side: Side
+    layout: HandLayout
     processor: HapticProcessor
     link: SerialLink | None
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -68,6 +65,7 @@ class HapticsDriver(Service[HapticsDriverConfig]):
 
     name = "haptics-driver"
     config_model = HapticsDriverConfig
+    runs_any_robot = True  # its hands' sensors, joints and glove mapping come from the robot file
 
     def __init__(self, config: HapticsDriverConfig, bus: Bus) -> None:
         super().__init__(config, bus)
@@ -78,18 +76,19 @@ class HapticsDriver(Service[HapticsDriverConfig]):
 
     def start(self) -> None:
         cfg = self.config
-        motors = MotorMap(tuple(m.name for m in cfg.motors), tuple(tuple(m.sensors) for m in cfg.motors),
-                          reduce=cfg.processing.reduce)
         p = cfg.processing
         params = ProcessingParams(p.lowpass_cutoff_hz, p.threshold_counts, p.threshold_noise_k, p.full_scale_counts)
-        self.groups = tuple(FingerGroup(g.name, tuple(HAND_JOINT_NAMES.index(j) for j in g.joints), tuple(g.sensors))
-                            for g in cfg.calibration.groups)
-        for side in dict.fromkeys(cfg.sides):
+        robot = load_robot(cfg.robot)
+        layouts = {side: hand_layout(cfg, robot, side) for side in dict.fromkeys(cfg.sides)}  # all checked first
+        for side, layout in layouts.items():
+            if layout.unfed:
+                self.log.info("%s glove: no sensor of the %s hand for the %s motor(s): they stay off", side,
+                              robot.name, ", ".join(layout.unfed))
             board = cfg.boards.get(side)
             link = None
             if board is not None and board.port:
                 link = SerialLink(board.port, board.baud, reconnect_s=cfg.reconnect_s)
-            hand = _Hand(side, HapticProcessor(params, motors), link)
+            hand = _Hand(side, layout, HapticProcessor(params, layout.motors), link)
             self.hands[side] = hand
             self.publishers[side] = self.bus.publisher(keys.HAPTIC_COMMAND(side=side))
             if cfg.calibration.on_start == "load" and self._load(hand):
@@ -110,6 +109,9 @@ class HapticsDriver(Service[HapticsDriverConfig]):
             return False
         try:
             baseline = Baseline.load(path)
+            if (baseline.n_joints, baseline.n_sensors) != (hand.layout.n_joints, hand.layout.n_sensors):
+                raise CalibrationError(f"{path} is for a hand of {baseline.n_joints} joints and {baseline.n_sensors} "
+                                       f"sensors, not this one's {hand.layout.n_joints} and {hand.layout.n_sensors}")
         except CalibrationError as exc:
             self.counters.inc(f"calibration/load_failed/{hand.side}")
             self.log.error("%s; calibrating instead", exc)
@@ -118,9 +120,13 @@ class HapticsDriver(Service[HapticsDriverConfig]):
         self.log.info("loaded calibration %s (%d samples)", path, baseline.n_samples)
         return True
 
+    @staticmethod
+    def _recorder(hand: _Hand) -> CalibrationRecorder:
+        return CalibrationRecorder(hand.layout.groups, hand.layout.n_joints, hand.layout.n_sensors)
+
     def _begin_calibration(self, hand: _Hand) -> None:
         with hand.lock:
-            hand.recorder = CalibrationRecorder(self.groups, len(HAND_JOINT_NAMES))
+            hand.recorder = self._recorder(hand)
             hand.calibration_ends_s = time.monotonic() + self.config.calibration.duration_s
         self.log.info("calibrating %s hand for %.1f s: move the fingers, touch nothing",
                       hand.side, self.config.calibration.duration_s)
@@ -136,7 +142,7 @@ class HapticsDriver(Service[HapticsDriverConfig]):
             except CalibrationError as exc:
                 self.counters.inc(f"calibration/failed/{hand.side}")
                 self.log.error("calibration of %s failed: %s; recording again", hand.side, exc)
-                hand.recorder = CalibrationRecorder(self.groups, len(HAND_JOINT_NAMES))
+                hand.recorder = self._recorder(hand)
                 return
             baseline.meta.update(side=hand.side, created_ns=str(time.time_ns()))
             hand.processor.set_baseline(baseline)
@@ -163,7 +169,7 @@ class HapticsDriver(Service[HapticsDriverConfig]):
     # -- inputs (Zenoh threads) ---------------------------------------------------------------
     def _on_joints(self, hand: _Hand, received: Received[JointState]) -> None:
         q = received.msg.hand_q_rad
-        if q.shape != (len(HAND_JOINT_NAMES),):
+        if q.shape != (hand.layout.n_joints,):
             self.counters.inc(f"rejected/joint_shape/{hand.side}")
             return
         hand.joints, hand.joints_at_s = received, time.monotonic()
@@ -173,6 +179,9 @@ class HapticsDriver(Service[HapticsDriverConfig]):
         msg = received.msg
         if msg.side != hand.side:
             self.counters.inc(f"rejected/wrong_side/{hand.side}")
+            return
+        if msg.fsr_counts.shape != (hand.layout.n_sensors,):  # another hand's frame
+            self.counters.inc(f"rejected/tactile_shape/{hand.side}")
             return
         joints = hand.joints
         if joints is None or now - hand.joints_at_s > self.config.stale_after_s:

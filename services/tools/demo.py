@@ -451,7 +451,7 @@ def cli(argv: list[str] | None = None) -> int:
                         help="comma-separated services that run as one process (`bunny group`; "
                              f"default {','.join(CONTROL_PATH)}; none: each alone)")
     parser.add_argument("--robot", metavar="NAME_OR_FILE", help=f"the robot (default {DEFAULT_ROBOT}; bunny robots "
-                        "list); services that run the default robot only are left out (the haptics-driver)")
+                        "list); services that run the default robot only would be left out")
     parser.add_argument("--build-wait", type=float, default=600.0, metavar="S",
                         help="wait up to this long for arm-control's first build of its solvers (default 600 s)")
     args = parser.parse_args(argv)

@@ -177,8 +177,8 @@ class Clearance:
 
     def __init__(self, robot: Robot | None = None) -> None:
         """``robot``: a robot file's (None, or the project's own: the hand-placed spheres)."""
-        self._sides: dict[Side, _Spheres] = {s: _Side(s) if robot is None or robot.builtin else _FileSide(robot, s)
-                                             for s in SIDES}
+        self._sides: dict[Side, _Spheres] = {s: _Side(s) if robot is None or robot.placed_spheres
+                                             else _FileSide(robot, s) for s in SIDES}
 
     def measure(self, q_rad: Mapping[Side, ArmHandQ]) -> ClearanceResult:
         C = {s: self._sides[s].centers_world(*q_rad[s]) for s in SIDES}

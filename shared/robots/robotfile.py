@@ -122,6 +122,42 @@ class TouchSensor(_Strict):
         return self.link or self.name
 
 
+class GraspSpec(_Strict):
+    """How the scripted operator of ``bunny eval`` grasps an upright object from the side with this
+    hand (palm facing it, fingers forward). Lengths in the operator frame; the defaults are the
+    project's Ability hand's."""
+
+    depth_m: float = Field(default=0.112, gt=0, description="The object's axis this far along the fingers "
+                           "(operator z) from the hand frame's origin")
+    palm_gap_m: float = Field(default=0.017, gt=0, description="The object's surface this far out of the palm "
+                              "(operator x) from the origin")
+    height_m: float = Field(default=0.08, gt=0, description="The origin this high over the table while "
+                            "grasping (the lowest the arm can take the hand there)")
+    approach_m: float = Field(default=0.09, gt=0, description="The open hand waits this far beside the object "
+                              "before sliding in (the thumb, out of the palm, short of it)")
+    closure: float = Field(default=0.5, ge=0, le=1, description="The operator's fingers closed this share of a fist")
+    thumb_deg: tuple[float, float, float, float] = Field(
+        default=(60.0, 20.0, 0.0, 0.0), description="The operator's thumb in the grip (bunny.human_hand's angles)")
+    approach_thumb_deg: tuple[float, float, float, float] = Field(
+        default=(0.0, 90.0, 0.0, 0.0), description="The operator's thumb while approaching (default: swung out "
+        "of the palm)")
+
+
+#: The glove's vibration motors, in the board's order (firmware/README.md).
+GLOVE_FINGERS: tuple[str, ...] = ("thumb", "index", "middle", "ring", "pinky")
+GloveFinger = Literal["thumb", "index", "middle", "ring", "pinky"]
+
+
+class HapticMotor(_Strict):
+    """One glove motor: the touch sensors it feels and the joints their no-contact reading depends on."""
+
+    finger: GloveFinger
+    sensors: list[str] = Field(min_length=1, description="Touch sensor names (a hand without any: its "
+                               "fingertip links)")
+    joints: list[str] = Field(min_length=1, description="Hand joints the sensors' no-contact reading "
+                              "depends on (the haptics-driver's calibration)")
+
+
 class HandSpec(_Strict):
     """One hand. Its actuated joints are the URDF's movable joints that no mimic drives."""
 
@@ -141,6 +177,10 @@ class HandSpec(_Strict):
     scale: float = Field(default=1.0, gt=0, description="Human vectors are multiplied by it")
     limits: dict[str, JointOverride] = Field(default_factory=dict)
     sim: SimGains
+    grasp: GraspSpec = Field(default_factory=GraspSpec, description="The task suite's side grasp with this hand")
+    haptics: list[HapticMotor] | None = Field(default=None, description="Which sensors feed which glove motor; "
+                                              "default: each fingertip (thumb first) its finger's motor, with the "
+                                              "sensors and actuated joints on that finger")
 
     @property
     def sensor_links(self) -> list[tuple[TouchSensor | None, str]]:
@@ -156,6 +196,9 @@ class SphereSettings(_Strict):
 
     margin_m: float = Field(default=0.02, gt=0)
     max_per_link: int = Field(default=16, gt=0)
+    fitted: bool = Field(default=False, description="The project's robot (builtin arm and hands) gets spheres "
+                         "fitted to its generated URDFs too, not its hand-placed ones (robots from URDF files "
+                         "always get fitted spheres)")
 
 
 class RobotFile(_Strict):
@@ -449,6 +492,44 @@ class Robot:
         """Arm and hands are the project's generated models (their own scene, spheres and 3D view)."""
         return self.arm["right"].urdf_path is None and all(h.urdf_path is None for h in self.hands.values())
 
+    @property
+    def placed_spheres(self) -> bool:
+        """The project's hand-placed collision spheres apply (its builtin models, unless fitted ones are asked)."""
+        return self.builtin and not self.spec.spheres.fitted
+
+
+@dataclass(frozen=True)
+class HapticFinger:
+    """One glove motor's inputs as indices: into the hand's sensors (TactileFrame order) and into its
+    joints (JointState.hand_q_rad: every movable joint, the URDF's order)."""
+
+    finger: str
+    sensors: tuple[int, ...]
+    joints: tuple[int, ...]
+
+
+def haptic_fingers(robot: Robot, side: Side) -> tuple[HapticFinger, ...]:
+    """The hand's touch -> glove mapping: its robot file's ``haptics``, else each fingertip (thumb
+    first) drives its finger's motor with the sensors on that finger (below the first joint on the way
+    to the tip) and the actuated joints on that way."""
+    spec, part = robot.spec.hands[side], robot.hands[side]
+    names = [t.name if t is not None else link for t, link in spec.sensor_links]
+    actuated, state = part.joint_names, part.full_joint_names
+    if spec.haptics is not None:
+        return tuple(HapticFinger(m.finger, tuple(names.index(n) for n in m.sensors),
+                                  tuple(state.index(j) for j in m.joints)) for m in spec.haptics)
+    links = [link for _, link in spec.sensor_links]
+    out = []
+    for finger, tip in zip(GLOVE_FINGERS, spec.fingertips, strict=False):
+        way = part.urdf.path(part.base_link, tip) or []
+        first = next((j.name for j in way if j.movable), None)
+        on_finger = tuple(i for i, link in enumerate(links) if first is not None
+                          and first in [j.name for j in part.urdf.path(part.base_link, link) or []])
+        joints = tuple(state.index(j.name) for j in way if j.name in actuated)
+        if on_finger and joints:
+            out.append(HapticFinger(finger, on_finger, joints))
+    return tuple(out)
+
 
 def shipped_robots() -> dict[str, Path]:
     """Name -> file of every robot file shipped with the package."""
@@ -626,6 +707,23 @@ def _resolve_hand(spec: HandSpec, base_dir: Path, side: Side, report: _Report) -
     joints = tuple(_limits(t.joint(n), spec.limits.get(n), t, (*here, "limits", n) if n in spec.limits else
                            (*here, "urdf"), report) for n in order)
     _check_gains(spec.sim, len(order), (*here, "sim"), report)
+    if spec.haptics is not None:
+        sensors = [t_.name if t_ is not None else link for t_, link in spec.sensor_links]
+        for i, m in enumerate(spec.haptics):
+            for k, name in enumerate(m.sensors):
+                if name not in sensors:
+                    report.add((*here, "haptics", i, "sensors", k), f"{name!r} is not a touch sensor of the hand; "
+                               f"sensors: {_names(sensors)}")
+            for k, name in enumerate(m.joints):
+                if name not in movable_names:
+                    report.add((*here, "haptics", i, "joints", k), f"{name!r} is not a movable joint of the hand; "
+                               f"joints: {_names(movable_names)}")
+        fingers = [m.finger for m in spec.haptics]
+        if len(set(fingers)) != len(fingers):
+            report.add((*here, "haptics"), "one entry per glove finger")
+    elif len(spec.fingertips) > len(GLOVE_FINGERS):
+        report.add((*here, "fingertips"), f"more fingertips than the glove's {len(GLOVE_FINGERS)} motors: "
+                   "name the haptics mapping")
     return Part(t, path, spec.base_link, joints, tuple(mimics))
 
 

@@ -179,6 +179,7 @@ def recover_cli(argv: Sequence[str] | None = None) -> int:
 
 # --------------------------------------------------------------------------- export
 def export_cli(argv: Sequence[str] | None = None) -> int:
+    from bunny.robots.robotfile import RobotFileError, load_robot
     from bunny_services.tools.episodes.export import ExportError, export_zarr
 
     p = argparse.ArgumentParser(prog="bunny export",
@@ -191,13 +192,16 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-tactile", action="store_true")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--robot", metavar="NAME_OR_FILE",
+                   help="the robot recorded (default: the one the recorder ran, saved in each episode)")
     args = p.parse_args(argv)
     size = tuple(int(v) for v in args.image_size.lower().split("x")) if args.image_size else None
     try:
+        robot = load_robot(args.robot) if args.robot else None
         rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, images=not args.no_images,
                           image_size=size, tactile=not args.no_tactile,  # type: ignore[arg-type]
-                          overwrite=args.overwrite, only_success=args.only_success)
-    except (ExportError, OSError) as exc:
+                          overwrite=args.overwrite, only_success=args.only_success, robot=robot)
+    except (ExportError, RobotFileError, OSError) as exc:
         print(f"bunny export: {exc}", file=sys.stderr)
         return 1
     print(f"{rep.output}: {len(rep.episodes)} episodes, {rep.steps} steps at {args.rate_hz:g} Hz")

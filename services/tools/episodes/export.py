@@ -11,21 +11,24 @@ Layout (zarr format 2, as ``zarr<3`` and DP's ``ReplayBuffer`` read it)::
     data/stamp_ns         (N,)          int64   grid times
     data/state            (N, Ds)       float32 per side: arm q (7), hand q (10)      [left, right]
     data/action           (N, Da)       float32 per side: applied arm q (7), applied hand q_active (6)
+                                        (the project's robot; another robot: its joints, named by its file)
     data/img_<camera>     (N, H, W, 3)  uint8   RGB
-    data/tactile_force    (N, 30 x S)   float32 FSR counts (wire order per side)
+    data/tactile_force    (N, 30 x S)   float32 FSR counts (wire order per side; a robot file's sensors)
     data/tactile_impulse  (N, 30 x S)   float32 F_k - F_(k-1): counts per export step (0 at k = 0)
     data/tactile_points   (N, 30 x S, 5) float32 FSR site (x, y, z) in the world by FK of the
                                         state, force_active (F > 500), impulse_active (|I| > 50)
     meta/episode_ends     (E,)          int64   cumulative step counts (DP's convention)
 
-Actions fall back to the commanded targets (``bunny/arm/{side}/command``, ...) when the applied
-ones were not recorded, and to the next step's measured state when neither was. Root attributes
-name every column, the rate, and each episode's file, task and success.
+The robot is the one the recorder ran (its config in the file), unless given. Actions fall back to
+the commanded targets (``bunny/arm/{side}/command``, ...) when the applied ones were not recorded,
+and to the next step's measured state when neither was. Root attributes name every column, the
+rate, and each episode's file, task and success.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +39,9 @@ import numpy as np
 from bunny import keys
 from bunny.errors import BunnyError
 from bunny.messages import SIDES, Side
-from bunny.robots import ARM_JOINT_NAMES, FSR_SITE_NAMES, HAND_ACTIVE_JOINT_NAMES, HAND_JOINT_NAMES
+from bunny.robots import FSR_SITE_NAMES
+from bunny.robots.robotfile import Robot, RobotFileError, load_robot
+from bunny.service import DEFAULT_ROBOT
 from bunny_services.tools.episodes.episode_file import EpisodeFile, Stream, read_episode
 
 log = logging.getLogger("bunny.recorder.export")
@@ -108,8 +113,22 @@ def _action_stream(ep: EpisodeFile, side: Side, part: str) -> Stream | None:
     return ep.streams.get(applied) or ep.streams.get(commanded)
 
 
+def recorded_robot(ep: EpisodeFile) -> Robot:
+    """The robot the recorder ran (its ``robot`` setting, saved in the episode's ``recorder_config``)."""
+    try:
+        name = json.loads(ep.metadata.get("recorder_config", {}).get("json", "{}")).get("robot", DEFAULT_ROBOT)
+    except ValueError:
+        name = DEFAULT_ROBOT
+    try:
+        return load_robot(name)
+    except RobotFileError as exc:
+        raise ExportError(f"{ep.path.name} was recorded with the robot {name!r}, which does not load here "
+                          f"(pass --robot): {exc}") from None
+
+
 def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
-          image_size: tuple[int, int] | None = None, tactile: bool = True) -> Aligned:
+          image_size: tuple[int, int] | None = None, tactile: bool = True, robot: Robot | None = None) -> Aligned:
+    robot = robot if robot is not None else recorded_robot(ep)
     sides = _sides(ep)
     if not sides:
         raise ExportError(f"{ep.path.name}: no joint states recorded")
@@ -122,21 +141,26 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
     for side, js in zip(sides, states, strict=True):
         arm = interp(t, js, js.column("arm_q_rad"))
         hand = interp(t, js, js.column("hand_q_rad"))
-        columns[side] = slice(width, width + 7), slice(width + 7, width + 7 + hand.shape[1])
-        width += 7 + hand.shape[1]
+        arm_names, hand_part = robot.arm[side].joint_names, robot.hands[side]
+        if arm.shape[1] != len(arm_names):
+            raise ExportError(f"{ep.path.name}: {arm.shape[1]} arm joints recorded, the {robot.name} robot has "
+                              f"{len(arm_names)} (pass --robot)")
+        n_arm = arm.shape[1]
+        columns[side] = slice(width, width + n_arm), slice(width + n_arm, width + n_arm + hand.shape[1])
+        width += n_arm + hand.shape[1]
         state_cols += [arm, hand]
-        hand_names = (HAND_JOINT_NAMES if hand.shape[1] == len(HAND_JOINT_NAMES)
+        hand_names = (hand_part.full_joint_names if hand.shape[1] == len(hand_part.full_joint_names)
                       else [f"hand{i}" for i in range(hand.shape[1])])
-        state_names += [f"{side}/{n}" for n in (*ARM_JOINT_NAMES, *hand_names)]
+        state_names += [f"{side}/{n}" for n in (*arm_names, *hand_names)]
         arm_cmd, hand_cmd = _action_stream(ep, side, "arm"), _action_stream(ep, side, "hand")
         if arm_cmd is not None:
             action_cols.append(interp(t, arm_cmd, arm_cmd.column("q_rad")))
         else:  # no command recorded: the next measured arm position
             action_cols.append(np.vstack([arm[1:], arm[-1:]]))
-        action_names += [f"{side}/{n}" for n in ARM_JOINT_NAMES]
+        action_names += [f"{side}/{n}" for n in arm_names]
         if hand_cmd is not None:
             action_cols.append(interp(t, hand_cmd, hand_cmd.column("q_active_rad")))
-            action_names += [f"{side}/{n}" for n in HAND_ACTIVE_JOINT_NAMES]
+            action_names += [f"{side}/{n}" for n in hand_part.joint_names]
     out = Aligned(t, np.hstack(state_cols).astype(np.float32), np.hstack(action_cols).astype(np.float32),
                   state_names, action_names)
     if images:
@@ -152,12 +176,21 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
                     frames.append(cache[int(i)])
                 out.images[name] = np.stack(frames)
     if tactile:
-        _tactile(ep, columns, t, out)
+        _tactile(ep, columns, t, out, robot)
     return out
 
 
-def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned) -> None:
+def sensor_names(robot: Robot, side: Side) -> list[str]:
+    """The touch sensors' names, TactileFrame order (a hand without any: its fingertips)."""
+    if robot.builtin:
+        return list(FSR_SITE_NAMES)
+    return [t.name if t is not None else link for t, link in robot.spec.hands[side].sensor_links]
+
+
+def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned,
+             robot: Robot) -> None:
     from bunny.foxglove import ArmHandKinematics
+    from bunny.robots.chain import ArmHandChain
 
     forces, points = [], []
     for side, js_cols in columns.items():
@@ -165,9 +198,18 @@ def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.nd
         if stream is None:
             continue
         force = interp(t, stream, stream.column("fsr_counts"))
-        kin = ArmHandKinematics(side)
-        xyz = np.stack([kin.positions(kin.q(s[js_cols[0]].astype(float), s[js_cols[1]].astype(float)), FSR_SITE_NAMES)
-                        for s in out.state])
+        if robot.builtin:  # the sites of the project's generated model
+            kin = ArmHandKinematics(side)
+            xyz = np.stack([kin.positions(kin.q(s[js_cols[0]].astype(float), s[js_cols[1]].astype(float)),
+                                          FSR_SITE_NAMES) for s in out.state])
+        else:  # the sensors' links of the robot file's URDFs
+            chain = ArmHandChain(robot, side)
+            xyz = np.stack([np.array([T[:3, 3] for T in chain.world(s[js_cols[0]].astype(float),
+                                                                    s[js_cols[1]].astype(float),
+                                                                    chain.sensor_frames)]) for s in out.state])
+        if xyz.shape[1] != force.shape[1]:
+            raise ExportError(f"{ep.path.name}: {force.shape[1]} touch sensors recorded on the {side} hand, the "
+                              f"{robot.name} robot has {xyz.shape[1]} (pass --robot)")
         forces.append(force)
         points.append(xyz)
     if not forces:
@@ -190,7 +232,7 @@ class ExportReport:
 
 def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, images: bool = True,
                 image_size: tuple[int, int] | None = None, tactile: bool = True,
-                overwrite: bool = False, only_success: bool = False) -> ExportReport:
+                overwrite: bool = False, only_success: bool = False, robot: Robot | None = None) -> ExportReport:
     import zarr
 
     output = Path(output)
@@ -202,7 +244,7 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
         if only_success and ep.success is not True:
             log.info("skipping %s (success=%s)", path, ep.success)
             continue
-        aligned.append((ep, align(ep, rate_hz, images=images, image_size=image_size, tactile=tactile)))
+        aligned.append((ep, align(ep, rate_hz, images=images, image_size=image_size, tactile=tactile, robot=robot)))
     if not aligned:
         raise ExportError("no episode to export")
     first = aligned[0][1]
@@ -236,6 +278,7 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
         "tactile": {"force_threshold": FORCE_THRESHOLD, "impulse_threshold": IMPULSE_THRESHOLD,
                     "points_columns": ["x_m", "y_m", "z_m", "force_active", "impulse_active"],
                     "sites": [f"{s}/{n}" for s in _sides(aligned[0][0])
-                              if keys.TACTILE(side=s).key in aligned[0][0].streams for n in FSR_SITE_NAMES]},
+                              if keys.TACTILE(side=s).key in aligned[0][0].streams
+                              for n in sensor_names(robot or recorded_robot(aligned[0][0]), s)]},
     })
     return ExportReport(str(output), episodes, int(ends[-1]))

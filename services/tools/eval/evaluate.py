@@ -52,6 +52,7 @@ from bunny.messages import (
 )
 from bunny.robots.clearance import ArmHandQ, Clearance
 from bunny.robots.robotfile import load_robot
+from bunny.service import DEFAULT_ROBOT
 from bunny.stat_names import ArmControlCounter, is_arm_clamp, per_side
 from bunny_services.registry import PIPELINE
 from bunny_services.tools.episodes.report import episode_row
@@ -62,7 +63,7 @@ from bunny_services.tools.visionpro_sim.scripts import Script
 from bunny_services.tools.visionpro_sim.simulator import ScriptedSource, Simulator
 
 from .operator import ScriptedOperator, World
-from .suite import SUCCESS_HOLD_S, TASKS, Task
+from .suite import SUCCESS_HOLD_S, TASKS, Grasp, Task
 
 #: ``--set`` overrides per system. The baseline is the public code's approach: one damped
 #: least-squares IK step per frame with no collision or singularity terms and no safety filter,
@@ -146,6 +147,7 @@ class Pipeline:
     def __init__(self, system: str, out_dir: Path, *, codegen: bool, robot: str | None = None) -> None:
         self.system = system
         self.robot = robot
+        self.grasp = Grasp.of(load_robot(robot or DEFAULT_ROBOT))  # the scripted operator's, for this hand
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.operator = ScriptedOperator()
         live = Script("operator", "the scripted task operator", math.inf, self.operator.at)
@@ -240,14 +242,14 @@ class Pipeline:
         counts0 = self.trace.safety_counts()
         self.trace.reset()
         t0 = time.monotonic()
-        op.play(task.steps())
+        op.play(task.steps(self.grasp))
         since: float | None = None
         success_t: float | None = None
         while time.monotonic() - t0 < task.time_limit_s:
             time.sleep(0.02)
             now = time.monotonic()
             w = self.world()
-            ok = w is not None and task.success(w, start)
+            ok = w is not None and task.success(w, start, self.grasp)
             if ok and since is None:
                 since = now
             elif not ok:

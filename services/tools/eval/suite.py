@@ -18,6 +18,7 @@ import pinocchio as pin
 from bunny.frames import quat_wxyz_from_matrix, rot_x, rot_z
 from bunny.human_hand import THUMB, open_hand
 from bunny.messages import SIDES, InitMode, Side
+from bunny.robots.robotfile import GraspSpec, Robot
 from bunny.workcell import (
     BIN_FLOOR_M,
     BIN_HALF_M,
@@ -33,25 +34,74 @@ from .operator import R_PALM_DOWN, R_PALM_IN, Goal, Step, World, open_thumb_out,
 Layout = dict[str, tuple[np.ndarray, np.ndarray]]  # name -> (position (3,), quaternion wxyz (4,))
 SUCCESS_HOLD_S = 0.5
 
-#: The right ee relative to the toy for a side grasp (palm facing the toy from the right, fingers
-#: forward, as one picks up a bottle): the body stands 3 mm off the palm face just past the finger
-#: roots, the ee at its lowest reachable height (8 cm: arm-control keeps the palm's lower edge off
-#: the table). The thumb, swung out of the palm beforehand, stands just behind the body; closing,
-#: the fingers wrap the body from its far side while the thumb bends onto it from behind.
 TOY_HALF_HEIGHT_M = TOY.half_height_m
-TOY_GRASP_EE_Z_M = 0.08
-
-
-def side_grasp_m(radius_m: float, half_height_m: float) -> np.ndarray:
-    """The right ee relative to an upright cylinder's centre (on the table) for the side grasp."""
-    return np.array([-0.112, -(radius_m + 0.017), TOY_GRASP_EE_Z_M - half_height_m])
-
-
-TOY_GRASP_M = side_grasp_m(TOY.body_radius_m, TOY_HALF_HEIGHT_M)
-#: Where the open hand waits before sliding in sideways: beside the toy, the thumb behind it.
-TOY_APPROACH_M = np.array([-0.02, -0.09, 0.0])
 #: Palm-face offset from the ee origin along the palm normal, and the palm's half length.
 PALM_FACE_M, PALM_HALF_LENGTH_M = 0.012, 0.05
+
+
+def _grip(closure: float, thumb_deg: tuple[float, ...]) -> np.ndarray:
+    a = power_grasp(closure)
+    a[THUMB] = np.radians(thumb_deg)
+    return a
+
+
+def _approach_hand(thumb_deg: tuple[float, ...]) -> np.ndarray:
+    a = open_thumb_out()
+    a[THUMB] = np.radians(thumb_deg)
+    return a
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """The side grasp of one robot hand (palm facing the object from the right, fingers forward, as
+    one picks up a bottle), from its robot file's ``hands.right.grasp``. The project's Ability hand's
+    (the defaults of :class:`~bunny.robots.robotfile.GraspSpec`): the body stands 5 mm off the palm
+    face just past the finger roots, the ee at its lowest reachable height (8 cm: arm-control keeps
+    the palm's lower edge off the table). The thumb, swung out of the palm beforehand, stands just
+    behind the body; closing, the fingers (half closed: they stop on the toy, the rest is squeeze)
+    wrap the body from its far side while the thumb bends onto it from behind (the retargeted thumb
+    flexes 0.75 rad: only a thumb across the palm and little abducted gives the Ability thumb's
+    flexor that much)."""
+
+    depth_m: float
+    palm_gap_m: float
+    height_m: float
+    approach_m: float
+    grip: np.ndarray  # the operator's fingers (5, 4) gripping
+    approach: np.ndarray  # ... while approaching
+
+    @classmethod
+    def from_spec(cls, g: GraspSpec) -> Grasp:
+        return cls(g.depth_m, g.palm_gap_m, g.height_m, g.approach_m, _grip(g.closure, g.thumb_deg),
+                   _approach_hand(g.approach_thumb_deg))
+
+    @classmethod
+    def of(cls, robot: Robot) -> Grasp:
+        return cls.from_spec(robot.spec.hands["right"].grasp)
+
+    def offset_m(self, radius_m: float, half_height_m: float) -> np.ndarray:
+        """The right ee relative to an upright cylinder's centre (on the table)."""
+        return np.array([-self.depth_m, -(radius_m + self.palm_gap_m), self.height_m - half_height_m])
+
+    @property
+    def toy_m(self) -> np.ndarray:
+        return self.offset_m(TOY.body_radius_m, TOY_HALF_HEIGHT_M)
+
+    @property
+    def cup_m(self) -> np.ndarray:
+        return self.offset_m(CUP_RADIUS_M, CUP_HALF_HEIGHT_M)
+
+    @property
+    def waiting_m(self) -> np.ndarray:
+        """Where the open hand waits before sliding in sideways (from the grasp pose): beside the
+        object, the thumb behind it."""
+        return np.array([-0.02, -self.approach_m, 0.0])
+
+
+#: The project's hand's grasp (what the tasks use unless given a robot's).
+ABILITY = Grasp.from_spec(GraspSpec())
+TOY_GRASP_M = ABILITY.toy_m
+GRIP = ABILITY.grip
 
 
 def _quat_z(yaw: float) -> np.ndarray:
@@ -72,8 +122,8 @@ class Task:
     description: str
     init_mode: InitMode
     layout: Callable[[np.random.Generator], Layout]
-    steps: Callable[[], list[Step]]
-    success: Callable[[World, World], bool]  # (now, at the start of the trial)
+    steps: Callable[..., list[Step]]  # (grasp: Grasp = ABILITY)
+    success: Callable[..., bool]  # (now, at the start of the trial, grasp: Grasp = ABILITY)
     #: True: success is judged on the final scene (the object must stay where it was put);
     #: False: once it held for SUCCESS_HOLD_S (a lift that is put down again afterwards).
     at_end: bool = True
@@ -96,36 +146,24 @@ def _right(p: np.ndarray, R: np.ndarray, fingers: np.ndarray) -> dict[Side, Goal
     return {"right": Goal(p, R, fingers)}
 
 
-def _pick_steps(name: str = "toy", grasp_m: np.ndarray = TOY_GRASP_M) -> list[Step]:
+def _pick_steps(g: Grasp, name: str = "toy") -> list[Step]:
     """Reach beside the object, slide the open hand in sideways, grasp, lift (right arm, palm in)."""
     R = R_PALM_IN["right"]
+    grasp_m = g.toy_m if name == "toy" else g.cup_m
 
     def at_toy(offset_m: np.ndarray, fingers: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
         return lambda w: _right(w.pos(name) + grasp_m + offset_m, R, fingers)
 
     return [
         # (high enough that the hand turning palm in and the thumb swinging out clear the toy)
-        Step("reach", at_toy(TOY_APPROACH_M + np.array([0.0, 0.0, 0.12]), open_thumb_out()), move_s=3.0,
+        Step("reach", at_toy(g.waiting_m + np.array([0.0, 0.0, 0.12]), g.approach), move_s=3.0,
              tol_m=0.015, timeout_s=4.0),
-        Step("descend", at_toy(TOY_APPROACH_M, open_thumb_out()), move_s=1.5, tol_m=0.01, timeout_s=3.0),
-        Step("approach", at_toy(np.zeros(3), open_thumb_out()), move_s=1.5, tol_m=0.006, hold_s=0.3,
+        Step("descend", at_toy(g.waiting_m, g.approach), move_s=1.5, tol_m=0.01, timeout_s=3.0),
+        Step("approach", at_toy(np.zeros(3), g.approach), move_s=1.5, tol_m=0.006, hold_s=0.3,
              timeout_s=4.0),
-        Step("grasp", at_toy(np.zeros(3), GRIP), move_s=1.0, tol_m=None, hold_s=0.4),
-        Step("lift", from_hand("right", [0, 0, 0.15], GRIP, R), move_s=1.5, tol_m=0.03),
+        Step("grasp", at_toy(np.zeros(3), g.grip), move_s=1.0, tol_m=None, hold_s=0.4),
+        Step("lift", from_hand("right", [0, 0, 0.15], g.grip, R), move_s=1.5, tol_m=0.03),
     ]
-
-
-def _grip() -> np.ndarray:
-    """The side grasp's hand: fingers half closed (they stop on the toy, the rest is squeeze), the
-    thumb still out of the palm, bent onto the toy (the retargeted thumb flexes 0.75 rad: only a
-    thumb across the palm and little abducted gives the Ability thumb's flexor that much)."""
-    a = power_grasp(0.5)
-    a[THUMB] = np.radians([60.0, 20.0, 0.0, 0.0])
-    return a
-
-
-#: Finger closure of the grasp.
-GRIP = _grip()
 
 
 def from_hand(side: Side, offset_m: list[float], fingers: np.ndarray,
@@ -142,36 +180,36 @@ def carry_toy_to(point: Callable[[World], np.ndarray], side: Side, fingers: np.n
     return lambda w: {side: Goal(w.ee(side)[:3, 3] + point(w) - w.pos("toy"), R, fingers)}
 
 
-def _pick_place_steps() -> list[Step]:
+def _pick_place_steps(g: Grasp = ABILITY) -> list[Step]:
     R = R_PALM_IN["right"]
 
     def over_bin(toy_z: float) -> Callable[[World], np.ndarray]:
         return lambda w: w.pos("bin") + np.array([0.0, 0.0, toy_z])
 
     return [
-        *_pick_steps(),
-        Step("carry", carry_toy_to(over_bin(BIN_WALL_M + 0.04 + TOY_HALF_HEIGHT_M), "right", GRIP, R),
+        *_pick_steps(g),
+        Step("carry", carry_toy_to(over_bin(BIN_WALL_M + 0.04 + TOY_HALF_HEIGHT_M), "right", g.grip, R),
              move_s=5.0, tol_m=0.02),
-        Step("aim", carry_toy_to(over_bin(BIN_WALL_M + 0.03 + TOY_HALF_HEIGHT_M), "right", GRIP, R),
+        Step("aim", carry_toy_to(over_bin(BIN_WALL_M + 0.03 + TOY_HALF_HEIGHT_M), "right", g.grip, R),
              move_s=0.8, tol_m=0.015),
-        Step("put down", carry_toy_to(over_bin(BIN_FLOOR_M + 0.01 + TOY_HALF_HEIGHT_M), "right", GRIP, R),
+        Step("put down", carry_toy_to(over_bin(BIN_FLOOR_M + 0.01 + TOY_HALF_HEIGHT_M), "right", g.grip, R),
              move_s=1.0, tol_m=0.015),
         # open the fingers and straighten the thumb (still out of the palm: swinging it back in
         # bends it across the toy)
-        Step("release", from_hand("right", [0, 0, 0], open_thumb_out(), R), move_s=1.0, tol_m=None, hold_s=0.5),
+        Step("release", from_hand("right", [0, 0, 0], g.approach, R), move_s=1.0, tol_m=None, hold_s=0.5),
         # move the open palm sideways and back off the toy before lifting it (the thumb out behind
         # it must not hook its head; the palm's edge rises over the bin wall)
-        Step("slide off", from_hand("right", [-0.05, -0.07, 0.02], open_thumb_out(), R), move_s=1.2, tol_m=None,
+        Step("slide off", from_hand("right", [-0.05, -0.07, 0.02], g.approach, R), move_s=1.2, tol_m=None,
              hold_s=0.2),
         Step("retreat", from_hand("right", [0, 0, 0.12], open_hand(), R), move_s=1.2, tol_m=None, hold_s=1.0),
     ]
 
 
-def _toy_in_bin(w: World, start: World) -> bool:
+def _toy_in_bin(w: World, start: World, g: Grasp = ABILITY) -> bool:
     T_bin = w.bodies["bin"]
     p = T_bin[:3, :3].T @ (w.pos("toy") - T_bin[:3, 3])  # in the bin's frame
     inside = abs(p[0]) < BIN_HALF_M - 0.01 and abs(p[1]) < BIN_HALF_M - 0.01 and p[2] < TOY_HALF_HEIGHT_M + 0.03
-    released = np.linalg.norm(w.pos("toy") - (w.ee("right")[:3, 3] - TOY_GRASP_M)) > 0.06
+    released = np.linalg.norm(w.pos("toy") - (w.ee("right")[:3, 3] - g.toy_m)) > 0.06
     return bool(inside and released)
 
 
@@ -181,7 +219,7 @@ def _lift_layout(rng: np.random.Generator) -> Layout:
                                 rng.uniform(-0.1, 0.1))}
 
 
-def _lift_steps() -> list[Step]:
+def _lift_steps(g: Grasp = ABILITY) -> list[Step]:
     half_y = CARTON_HALF_M[1]
 
     def squeeze(gap_m: float, dz: float) -> Callable[[World], dict[Side, Goal]]:
@@ -212,7 +250,7 @@ def _lift_steps() -> list[Step]:
     ]
 
 
-def _carton_lifted(w: World, start: World) -> bool:
+def _carton_lifted(w: World, start: World, g: Grasp = ABILITY) -> bool:
     return bool(w.pos("carton")[2] > start.pos("carton")[2] + 0.08 and _tilt_rad(w.bodies["carton"]) < math.radians(20))
 
 
@@ -239,17 +277,19 @@ def _toy_bottom(w: World) -> np.ndarray:
     return T[:3, 3] - TOY_HALF_HEIGHT_M * T[:3, 2]
 
 
-def _level_toy(w: World) -> dict[Side, Goal]:
+def _level_toy(grip: np.ndarray) -> Callable[[World], dict[Side, Goal]]:
     """The right hand turned about the toy's centre so that the toy stands upright, as an operator
     seeing it lean would: after the carry it leans 14-30 deg forward in the side grasp (its
     bottom ~3.5 cm behind its centre), and a leaning toy let go on a palm falls off it."""
-    T = w.bodies["toy"]
-    R_fix = pin.Quaternion.FromTwoVectors(T[:3, 2], np.array([0.0, 0.0, 1.0])).matrix()  # toy axis -> up
-    T_ee = w.ee("right")
-    return {"right": Goal(T[:3, 3] + R_fix @ (T_ee[:3, 3] - T[:3, 3]), R_fix @ T_ee[:3, :3], GRIP)}
+    def goals(w: World) -> dict[Side, Goal]:
+        T = w.bodies["toy"]
+        R_fix = pin.Quaternion.FromTwoVectors(T[:3, 2], np.array([0.0, 0.0, 1.0])).matrix()  # toy axis -> up
+        T_ee = w.ee("right")
+        return {"right": Goal(T[:3, 3] + R_fix @ (T_ee[:3, 3] - T[:3, 3]), R_fix @ T_ee[:3, :3], grip)}
+    return goals
 
 
-def _handover_steps() -> list[Step]:
+def _handover_steps(g: Grasp = ABILITY) -> list[Step]:
     R = R_PALM_IN["right"]
     below = np.array([0.0, HANDOVER_LEFT_DY_M, -(HANDOVER_GAP_M + PALM_FACE_M)])
     # the left palm comes up with its thumb in the palm plane (swung out, it stands up under the
@@ -261,19 +301,19 @@ def _handover_steps() -> list[Step]:
         return lambda w: {"left": Goal(_toy_bottom(w) + below + [0, 0, dz], R_PALM_UP_LEFT, fingers)}
 
     return [
-        *_pick_steps(),
-        Step("carry", carry_toy_to(lambda w: HANDOVER_TOY_M, "right", GRIP, R), move_s=5.0, tol_m=0.02),
-        Step("level", _level_toy, move_s=1.5, tol_m=0.02, hold_s=0.3),
+        *_pick_steps(g),
+        Step("carry", carry_toy_to(lambda w: HANDOVER_TOY_M, "right", g.grip, R), move_s=5.0, tol_m=0.02),
+        Step("level", _level_toy(g.grip), move_s=1.5, tol_m=0.02, hold_s=0.3),
         Step("offer", left(-0.08, cupped), move_s=3.0, tol_m=0.025),
         Step("under", left(0.0, cupped), move_s=1.5, tol_m=0.02, hold_s=0.3),
         # the right hand opens with its thumb kept out of the palm, the toy standing on the left
         # palm; then it backs off along its fingers (its thumb, swung out behind the toy, must
         # clear it: sideways it dragged the toy over the left fingers, rising it caught the head),
         # and only then moves aside and up
-        Step("let go", from_hand("right", [0, 0, 0], open_thumb_out(), None), move_s=0.8, tol_m=None, hold_s=0.5),
-        Step("back off", from_hand("right", [-0.06, -0.01, 0.0], open_thumb_out(), None), move_s=1.0, tol_m=None,
+        Step("let go", from_hand("right", [0, 0, 0], g.approach, None), move_s=0.8, tol_m=None, hold_s=0.5),
+        Step("back off", from_hand("right", [-0.06, -0.01, 0.0], g.approach, None), move_s=1.0, tol_m=None,
              hold_s=0.1),
-        Step("slide off", from_hand("right", [0, -0.06, 0.0], open_thumb_out(), None), move_s=1.2, tol_m=None,
+        Step("slide off", from_hand("right", [0, -0.06, 0.0], g.approach, None), move_s=1.2, tol_m=None,
              hold_s=0.2),
         Step("clear", from_hand("right", [0, 0, 0.08], open_hand(), None), move_s=1.0, tol_m=None, hold_s=0.2),
         Step("catch", left(0.0, caught), move_s=0.8, tol_m=None, hold_s=0.4),
@@ -282,16 +322,16 @@ def _handover_steps() -> list[Step]:
     ]
 
 
-def _toy_in_left_hand(w: World, start: World) -> bool:
+def _toy_in_left_hand(w: World, start: World, g: Grasp = ABILITY) -> bool:
     toy = w.pos("toy")
     near_left = np.linalg.norm(toy - w.ee("left")[:3, 3]) < 0.16
-    off_right = np.linalg.norm(toy - (w.ee("right")[:3, 3] - TOY_GRASP_M)) > 0.06
+    off_right = np.linalg.norm(toy - (w.ee("right")[:3, 3] - g.toy_m)) > 0.06
     return bool(toy[2] > 0.12 and near_left and off_right)
 
 
 # ---------------------------------------------------------------------------- pour
 #: The cup (robot-driver scene): a tall slim cup the side grasp closes on like the toy's body.
-CUP_GRASP_M = side_grasp_m(CUP_RADIUS_M, CUP_HALF_HEIGHT_M)
+CUP_GRASP_M = ABILITY.cup_m
 #: Pouring: the right hand turns about its fingers' axis (pronation) until the cup lies this far
 #: past horizontal, its mouth this high over the bin's centre, beside it until then.
 POUR_TILT_RAD, POUR_MOUTH_Z_M = math.radians(120.0), BIN_WALL_M + 0.06
@@ -311,7 +351,8 @@ def _pour_layout(rng: np.random.Generator) -> Layout:
     }
 
 
-def _pour_goal(tilt_rad: float, mouth_dy_m: float, mouth_dz_m: float = 0.0) -> Callable[[World], dict[Side, Goal]]:
+def _pour_goal(grip: np.ndarray, tilt_rad: float, mouth_dy_m: float,
+               mouth_dz_m: float = 0.0) -> Callable[[World], dict[Side, Goal]]:
     """The right hand turned ``tilt_rad`` about the world x axis (its fingers' axis) with the cup's
     mouth, where the operator sees it in the hand now, ``mouth_dy_m`` beside the bin's centre and
     ``mouth_dz_m`` over the pouring height."""
@@ -321,11 +362,11 @@ def _pour_goal(tilt_rad: float, mouth_dy_m: float, mouth_dz_m: float = 0.0) -> C
         mouth_ee = T_ee[:3, :3].T @ (mouth_w - T_ee[:3, 3])  # where the mouth sits in the hand
         R = rot_x(-tilt_rad) @ R_PALM_IN["right"]
         target = w.pos("bin") + np.array([0.0, mouth_dy_m, POUR_MOUTH_Z_M + mouth_dz_m])
-        return {"right": Goal(target - R @ mouth_ee, R, GRIP)}
+        return {"right": Goal(target - R @ mouth_ee, R, grip)}
     return goals
 
 
-def _pour_steps() -> list[Step]:
+def _pour_steps(g: Grasp = ABILITY) -> list[Step]:
     def hold_bin(dz: float) -> Callable[[World], dict[Side, Goal]]:
         return lambda w: {"left": Goal(w.pos("bin") + HOLD_BIN_M + [0, 0, dz], R_PALM_DOWN_FINGERS_RIGHT,
                                        open_hand())}
@@ -333,15 +374,15 @@ def _pour_steps() -> list[Step]:
     return [
         Step("hold over", hold_bin(0.08), move_s=3.0, tol_m=0.02),
         Step("hold", hold_bin(0.0), move_s=1.5, tol_m=None, hold_s=0.3),
-        *_pick_steps("cup", CUP_GRASP_M),
+        *_pick_steps(g, "cup"),
         # beside the bin, the cup's bottom over the wall
-        Step("carry", _pour_goal(0.0, -0.12, 0.16), move_s=5.0, tol_m=0.02),
-        Step("pour", _pour_goal(POUR_TILT_RAD, 0.0), move_s=2.5, tol_m=0.03, hold_s=1.5),
-        Step("upright", _pour_goal(0.0, -0.12, 0.16), move_s=2.0, tol_m=None, hold_s=0.3),
+        Step("carry", _pour_goal(g.grip, 0.0, -0.12, 0.16), move_s=5.0, tol_m=0.02),
+        Step("pour", _pour_goal(g.grip, POUR_TILT_RAD, 0.0), move_s=2.5, tol_m=0.03, hold_s=1.5),
+        Step("upright", _pour_goal(g.grip, 0.0, -0.12, 0.16), move_s=2.0, tol_m=None, hold_s=0.3),
     ]
 
 
-def _poured(w: World, start: World) -> bool:
+def _poured(w: World, start: World, g: Grasp = ABILITY) -> bool:
     """The cup tipped past horizontal with its mouth over the inside of the bin, the bin still
     where it was (held) and the left hand on it."""
     T_cup, T_bin = w.bodies["cup"], w.bodies["bin"]

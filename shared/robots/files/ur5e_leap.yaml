@@ -11,7 +11,10 @@ arm:
   base_link: base_link
   flange_link: ee_link
   joints: [shoulder_pan_joint, shoulder_lift_joint, elbow_joint, wrist_1_joint, wrist_2_joint, wrist_3_joint]
-  home_rad: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+  # Palm down, fingers forward, 35 cm over the table, the wrist above the flange (wrist_2 at +90°):
+  # in UR's usual home (tool down, wrist_2 at -90°) a hand turned fingers-forward near the table
+  # has the wrist under it, and the arm cannot lower the hand to grasp.
+  home_rad: [-0.1, -1.64, 1.99, -0.36, 1.47, 0.0]
   sim:  # estimates: a stiff position servo, as the xArm7's
     kp_nm_per_rad: [2000.0, 2000.0, 1500.0, 800.0, 800.0, 400.0]
     damping_nms_per_rad: [80.0, 80.0, 60.0, 30.0, 30.0, 15.0]
@@ -32,6 +35,14 @@ hands:
       - {human_origin: 0, human_task: 16, robot_origin: base, robot_task: ring_tip_head}
     scale: 1.3  # minimises the mean vector error over the scripted poses (bench_hand_retarget.py)
     sim: {kp_nm_per_rad: 3.0, damping_nms_per_rad: 0.1}
+    # bunny eval's side grasp (the task suite grasps with the right hand). The LEAP palm's face is
+    # 3.4 cm out of its base frame and its fingers flex from 13 cm along it; its thumb swung out of
+    # the palm would stand 13 cm off it, so it comes in the palm's plane. The toy over the palm, the
+    # hand 2 cm higher than the Ability's: the fingers wrap its neck and the thumb closes over its
+    # head. Tried (bunny eval --tasks pick-place, seeds 0-4 or 0-2): toy 11.5 cm along at 8 cm 1/3,
+    # 10 cm along 1/5, 7 cm along 5/8; the thumb kept still 0/5; 7 cm along at 10 cm 5/5.
+    grasp: {depth_m: 0.07, palm_gap_m: 0.039, height_m: 0.10, approach_m: 0.06,
+            approach_thumb_deg: [0.0, 0.0, 0.0, 0.0]}
   left:
     urdf: leap_hand/leap_hand_left.urdf
     base_link: base
