@@ -46,9 +46,9 @@ def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_p
 
 @pytest.mark.slow
 def test_bunny_demo_runs_a_robot_no_one_here_wrote_from_its_robot_file(tmp_path: Path) -> None:
-    """The xArm7 with the LEAP hands (their makers' URDFs): every service that runs any robot runs it
-    (the haptics-driver, the Ability hand's only, is left out and said so), commands reach both arms
-    and hands, the recording's /tf carries the LEAP hand's links."""
+    """The xArm7 with the LEAP hands (their makers' URDFs): every service runs it (the haptics-driver
+    feels at the LEAP fingertips), commands reach both arms and hands and haptic frames flow, the
+    recording's /tf carries the LEAP hand's links."""
     from robot_files import xarm7_leap
 
     robot = xarm7_leap(tmp_path)
@@ -58,8 +58,10 @@ def test_bunny_demo_runs_a_robot_no_one_here_wrote_from_its_robot_file(tmp_path:
     assert out.stdout.strip(), out.stderr[-3000:]
     s = json.loads(out.stdout)
     assert s["ok"], {k: s.get(k) for k in ("error", "alive", "frames", "frames_reaching_robot", "recording")}
-    assert s["robot"] == str(robot) and s["left_out"] == ["haptics-driver"]
-    assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "recorder"} <= set(s["alive"])
+    assert s["robot"] == str(robot) and s["left_out"] == []
+    assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "recorder",
+            "haptics-driver"} <= set(s["alive"])
+    assert all(n > 0 for n in s["haptic_frames"].values())
     for path in ("hand", "arm"):
         assert s["poses_applied"][path]["applied_pct"] > 0
     with open(s["recording"]["path"], "rb") as f:

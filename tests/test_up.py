@@ -232,11 +232,17 @@ def test_members_of_a_group_must_agree_on_the_bus_they_share() -> None:
         assert "bus settings differ" in proc.stderr_tail()
 
 
-def test_another_robot_goes_to_every_service_that_runs_it_and_the_others_are_left_out() -> None:
+def test_another_robot_goes_to_every_service_that_runs_it_and_the_others_are_left_out(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from dataclasses import replace
+
     from bunny_services.registry import PIPELINE
+    from bunny_services.tools import up
     from bunny_services.tools.up import for_robot
 
-    names, left_out = for_robot(list(PIPELINE), "ur5e-leap")
+    assert for_robot(list(PIPELINE), "ur5e-leap") == (list(PIPELINE), [])  # every service reads robot files
+    monkeypatch.setitem(up.BY_NAME, "haptics-driver", replace(up.BY_NAME["haptics-driver"], any_robot=False))
+    names, left_out = for_robot(list(PIPELINE), "ur5e-leap")  # one that did not would be left out
     assert left_out == ["haptics-driver"] and "haptics-driver" not in names
     assert for_robot(list(PIPELINE), "xarm7-ability") == (list(PIPELINE), [])
     specs = stack("tcp/127.0.0.1:7447", names, router=True, sets={}, robot="ur5e-leap", colocate=())
