@@ -155,8 +155,11 @@ def test_check_reports_joints_spheres_and_reach(tmp_path: Path) -> None:
     assert report.parts["hand right"]["open_hand_ratio"] == pytest.approx(1.26, abs=0.05)
     assert len(report.reach) == 2 and all(len(r.reached) == 168 for r in report.reach)
     assert 0.0 <= report.reach_either <= 1.0
+    glove = report.parts["hand right"]["glove"]  # the LEAP's four fingertips, the pinky motor unfed
+    assert list(glove) == ["thumb", "index", "middle", "ring"] and glove["index"]["sensors"] == ["index_tip_head"]
     text = render(report)
     assert "j6" in text and "touch sensors: none" in text and "either" in text
+    assert "glove motors <- sensors (calibrated by joints): thumb <- 1 (12, 13, 14, 15)" in text
 
 
 def test_the_shipped_robots_reach_the_task_area() -> None:

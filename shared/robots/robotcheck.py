@@ -25,7 +25,7 @@ from bunny.messages import SIDES, Side
 from bunny.workcell import TASK_AREA_M
 
 from . import chain
-from .robotfile import Part, Robot, RobotFileError, load_robot, shipped_robots
+from .robotfile import Part, Robot, RobotFileError, haptic_fingers, load_robot, shipped_robots
 from .spheregen import FitSettings, SphereFitError, fit_part_cached, fit_settings
 
 #: How far the IK may end from a grid point and still count it reached.
@@ -222,8 +222,11 @@ def check(robot: Robot, spheres: bool = True, reach: bool = True) -> CheckReport
     for side in SIDES:
         table = _part_table(robot.hands[side])
         h = spec.hands[side]
+        names, joints = h.sensor_names, robot.hands[side].full_joint_names
+        glove = {f.finger: {"sensors": [names[i] for i in f.sensors], "joints": [joints[j] for j in f.joints]}
+                 for f in haptic_fingers(robot, side)}
         table.update(fingertips=h.fingertips, touch_sensors=[s.name for s in h.touch_sensors],
-                     vectors=[v.model_dump() for v in h.vectors], scale=h.scale)
+                     vectors=[v.model_dump() for v in h.vectors], scale=h.scale, glove=glove)
         ratio = open_hand_ratio(robot, side)
         table["open_hand_ratio"] = round(ratio, 3)
         if not 0.67 <= h.scale / ratio <= 1.5:
@@ -276,6 +279,9 @@ def render(report: CheckReport) -> str:
                          "  touch sensors: none (in simulation the fingertips sense contact)")
             lines.append(f"  vectors: {len(part['vectors'])}, scale {part['scale']:g} "
                          f"(open-hand length ratio robot/human {part['open_hand_ratio']:.2f})")
+            fed = ", ".join(f"{finger} <- {len(g['sensors'])} ({', '.join(g['joints'])})"
+                            for finger, g in part["glove"].items())
+            lines.append(f"  glove motors <- sensors (calibrated by joints): {fed or 'none'}")
     if report.spheres:
         lines.append("\ncollision spheres (fitted to the collision geometry):")
         for s in report.spheres:

@@ -21,7 +21,7 @@ import re
 import xml.parsers.expat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import yaml
@@ -143,9 +143,9 @@ class GraspSpec(_Strict):
         "of the palm)")
 
 
-#: The glove's vibration motors, in the board's order (firmware/README.md).
-GLOVE_FINGERS: tuple[str, ...] = ("thumb", "index", "middle", "ring", "pinky")
 GloveFinger = Literal["thumb", "index", "middle", "ring", "pinky"]
+#: The glove's vibration motors, in the board's order (firmware/README.md).
+GLOVE_FINGERS: tuple[str, ...] = get_args(GloveFinger)
 
 
 class HapticMotor(_Strict):
@@ -189,6 +189,11 @@ class HandSpec(_Strict):
         if self.touch_sensors:
             return [(t, t.link_name) for t in self.touch_sensors]
         return [(None, tip) for tip in self.fingertips]
+
+    @property
+    def sensor_names(self) -> list[str]:
+        """The touch sensors' names, wire order (a hand without any: its fingertip links)."""
+        return [t.name if t is not None else link for t, link in self.sensor_links]
 
 
 class SphereSettings(_Strict):
@@ -513,7 +518,7 @@ def haptic_fingers(robot: Robot, side: Side) -> tuple[HapticFinger, ...]:
     first) drives its finger's motor with the sensors on that finger (below the first joint on the way
     to the tip) and the actuated joints on that way."""
     spec, part = robot.spec.hands[side], robot.hands[side]
-    names = [t.name if t is not None else link for t, link in spec.sensor_links]
+    names = spec.sensor_names
     actuated, state = part.joint_names, part.full_joint_names
     if spec.haptics is not None:
         return tuple(HapticFinger(m.finger, tuple(names.index(n) for n in m.sensors),
@@ -708,7 +713,7 @@ def _resolve_hand(spec: HandSpec, base_dir: Path, side: Side, report: _Report) -
                            (*here, "urdf"), report) for n in order)
     _check_gains(spec.sim, len(order), (*here, "sim"), report)
     if spec.haptics is not None:
-        sensors = [t_.name if t_ is not None else link for t_, link in spec.sensor_links]
+        sensors = spec.sensor_names
         for i, m in enumerate(spec.haptics):
             for k, name in enumerate(m.sensors):
                 if name not in sensors:

@@ -184,7 +184,7 @@ def sensor_names(robot: Robot, side: Side) -> list[str]:
     """The touch sensors' names, TactileFrame order (a hand without any: its fingertips)."""
     if robot.builtin:
         return list(FSR_SITE_NAMES)
-    return [t.name if t is not None else link for t, link in robot.spec.hands[side].sensor_links]
+    return robot.spec.hands[side].sensor_names
 
 
 def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned,
