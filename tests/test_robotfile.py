@@ -162,6 +162,25 @@ def test_check_reports_joints_spheres_and_reach(tmp_path: Path) -> None:
     assert "glove motors <- sensors (calibrated by joints): thumb <- 1 (12, 13, 14, 15)" in text
 
 
+def test_the_fitted_spheres_variant_is_the_project_robot_but_for_its_spheres() -> None:
+    """The task suite's measurement of fitted spheres on the project's robot (benchmarks/robots):
+    the same file but for the spheres, with the speed caps the project's robot gets by name."""
+    from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
+
+    fitted = load_robot(Path(__file__).parents[1] / "benchmarks/robots/xarm7_ability_fitted.yaml")
+    project = load_robot("xarm7-ability")
+    assert fitted.builtin and not fitted.placed_spheres and project.placed_spheres
+    assert [j.velocity_rad_s for j in fitted.arm["right"].joints] == list(XARM7_TELEOP_V_MAX_RAD_S)
+    assert all(j.velocity_rad_s == 6.0 for s in ("left", "right") for j in fitted.hands[s].joints)
+    same = {"arm", "hands", "mount", "placement"}
+    a, b = fitted.spec.model_dump(include=same), project.spec.model_dump(include=same)
+    for dump in (a, b):
+        dump["arm"].pop("limits")
+        for h in dump["hands"].values():
+            h.pop("limits")
+    assert a == b
+
+
 def test_the_shipped_robots_reach_the_task_area() -> None:
     """The project's robot, as placed, reaches (nearly) all of the task suite's area between its arms."""
     report = check(load_robot("xarm7-ability"), spheres=False)

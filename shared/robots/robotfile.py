@@ -714,16 +714,16 @@ def _resolve_hand(spec: HandSpec, base_dir: Path, side: Side, report: _Report) -
     _check_gains(spec.sim, len(order), (*here, "sim"), report)
     if spec.haptics is not None:
         sensors = spec.sensor_names
-        for i, m in enumerate(spec.haptics):
-            for k, name in enumerate(m.sensors):
+        for i, motor in enumerate(spec.haptics):
+            for k, name in enumerate(motor.sensors):
                 if name not in sensors:
                     report.add((*here, "haptics", i, "sensors", k), f"{name!r} is not a touch sensor of the hand; "
                                f"sensors: {_names(sensors)}")
-            for k, name in enumerate(m.joints):
+            for k, name in enumerate(motor.joints):
                 if name not in movable_names:
                     report.add((*here, "haptics", i, "joints", k), f"{name!r} is not a movable joint of the hand; "
                                f"joints: {_names(movable_names)}")
-        fingers = [m.finger for m in spec.haptics]
+        fingers = [motor.finger for motor in spec.haptics]
         if len(set(fingers)) != len(fingers):
             report.add((*here, "haptics"), "one entry per glove finger")
     elif len(spec.fingertips) > len(GLOVE_FINGERS):
