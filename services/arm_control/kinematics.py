@@ -156,7 +156,7 @@ def load_arm_model(side: Side, *, robot: Robot | None = None, finger_stride: int
     ``finger_stride``: keep every n-th finger sphere (plus the tip), inflated by ``finger_inflate_m``
     so the kept ones still cover the finger capsule.
     """
-    if robot is not None and (not _is_project_robot(robot) or not robot.placed_spheres):
+    if robot is not None and not _is_project_robot(robot):
         return robot_arm_model(robot, side)
     model = load_pinocchio("arm_hand", side)
     data = model.createData()
@@ -224,11 +224,11 @@ def load_arm_model(side: Side, *, robot: Robot | None = None, finger_stride: int
 
 
 def _is_project_robot(robot: Robot) -> bool:
-    """Builtin arm and hands, mounted and placed as the generated models are: the hand-placed spheres apply."""
+    """Builtin arm and hands, mounted and placed as the generated models are, and no fitted spheres
+    asked for: the hand-placed spheres apply."""
     from bunny.robots.description import HAND_MOUNT_POSE
 
-    parts_builtin = robot.builtin
-    return parts_builtin and all(
+    return robot.placed_spheres and all(
         np.allclose(robot.spec.mount[s].matrix()[:3, 3], HAND_MOUNT_POSE.pos_m)
         and np.allclose(robot.spec.mount[s].matrix()[:3, :3], np.eye(3))
         and np.allclose(robot.spec.placement[s].matrix(), _placement(s)) for s in ("left", "right"))

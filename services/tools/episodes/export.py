@@ -39,7 +39,6 @@ import numpy as np
 from bunny import keys
 from bunny.errors import BunnyError
 from bunny.messages import SIDES, Side
-from bunny.robots import FSR_SITE_NAMES
 from bunny.robots.robotfile import Robot, RobotFileError, load_robot
 from bunny.service import DEFAULT_ROBOT
 from bunny_services.tools.episodes.episode_file import EpisodeFile, Stream, read_episode
@@ -67,6 +66,8 @@ class Aligned:
     tactile_force: np.ndarray | None = None
     tactile_impulse: np.ndarray | None = None
     tactile_points: np.ndarray | None = None
+    #: ``{side}/<sensor>`` of every recorded hand's touch sensors, the tactile columns' order
+    tactile_sites: list[str] = field(default_factory=list)
 
 
 def grid(streams: list[Stream], rate_hz: float) -> np.ndarray:
@@ -175,22 +176,16 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
                         cache[int(i)] = decode_image(stream.messages[int(i)]["data"], image_size)
                     frames.append(cache[int(i)])
                 out.images[name] = np.stack(frames)
+    out.tactile_sites = [f"{s}/{n}" for s in sides if keys.TACTILE(side=s).key in ep.streams
+                         for n in robot.spec.hands[s].sensor_names]
     if tactile:
         _tactile(ep, columns, t, out, robot)
     return out
 
 
-def sensor_names(robot: Robot, side: Side) -> list[str]:
-    """The touch sensors' names, TactileFrame order (a hand without any: its fingertips)."""
-    if robot.builtin:
-        return list(FSR_SITE_NAMES)
-    return robot.spec.hands[side].sensor_names
-
-
 def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned,
              robot: Robot) -> None:
     from bunny.foxglove import ArmHandKinematics
-    from bunny.robots.chain import ArmHandChain
 
     forces, points = [], []
     for side, js_cols in columns.items():
@@ -198,15 +193,9 @@ def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.nd
         if stream is None:
             continue
         force = interp(t, stream, stream.column("fsr_counts"))
-        if robot.builtin:  # the sites of the project's generated model
-            kin = ArmHandKinematics(side)
-            xyz = np.stack([kin.positions(kin.q(s[js_cols[0]].astype(float), s[js_cols[1]].astype(float)),
-                                          FSR_SITE_NAMES) for s in out.state])
-        else:  # the sensors' links of the robot file's URDFs
-            chain = ArmHandChain(robot, side)
-            xyz = np.stack([np.array([T[:3, 3] for T in chain.world(s[js_cols[0]].astype(float),
-                                                                    s[js_cols[1]].astype(float),
-                                                                    chain.sensor_frames)]) for s in out.state])
+        kin = ArmHandKinematics(side, robot)  # (the project's generated sites, or a robot file's sensor links)
+        xyz = np.stack([kin.positions(kin.q(s[js_cols[0]].astype(float), s[js_cols[1]].astype(float)),
+                                      kin.sensor_frames) for s in out.state])
         if xyz.shape[1] != force.shape[1]:
             raise ExportError(f"{ep.path.name}: {force.shape[1]} touch sensors recorded on the {side} hand, the "
                               f"{robot.name} robot has {xyz.shape[1]} (pass --robot)")
@@ -277,8 +266,6 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
         "action_names": first.action_names, "episodes": episodes,
         "tactile": {"force_threshold": FORCE_THRESHOLD, "impulse_threshold": IMPULSE_THRESHOLD,
                     "points_columns": ["x_m", "y_m", "z_m", "force_active", "impulse_active"],
-                    "sites": [f"{s}/{n}" for s in _sides(aligned[0][0])
-                              if keys.TACTILE(side=s).key in aligned[0][0].streams
-                              for n in sensor_names(robot or recorded_robot(aligned[0][0]), s)]},
+                    "sites": first.tactile_sites},
     })
     return ExportReport(str(output), episodes, int(ends[-1]))
