@@ -275,3 +275,61 @@ def test_hardware_driver_streams_arm_and_hand_and_reports_touch(tmp_path) -> Non
     finally:
         for f in fakes.values():
             f.stop()
+
+
+# ---------------------------------------------------------------------------- a robot file's devices
+def test_the_hardware_backend_drives_the_devices_a_robot_file_names_an_xarm_with_leap_hands(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from robot_files import xarm7_leap
+
+    from bunny_services.robot_driver.drivers.fake_dynamixel import FakeDynamixelBus
+
+    robot = xarm7_leap(tmp_path)  # arm.hardware: xarm, hands.*.hardware: leap-dynamixel
+    buses = {s: FakeDynamixelBus(tmp_path / f"leap_{s}", range(16)).start() for s in ("left", "right")}
+    apis: dict[str, FakeXArmAPI] = {}
+
+    def make_api(ip: str) -> FakeXArmAPI:
+        apis[ip] = FakeXArmAPI(ip, is_radian=True)
+        return apis[ip]
+
+    try:
+        cfg = RobotDriverConfig(backend="hardware", robot=str(robot),
+                                leap={"port": {s: str(tmp_path / f"leap_{s}") for s in ("left", "right")}})
+        drv = HardwareDriver(cfg, make_xarm_api=make_api)
+        drv.connect()
+        q_hand = np.linspace(0.0, 0.6, 16)
+        q_arm = drv.read_state()["right"].arm_q_rad
+        for _ in range(50):
+            drv.apply({s: SideTargets(q_arm, q_hand) for s in ("left", "right")})
+            time.sleep(0.005)
+        ticks = np.rint((q_hand + np.pi) * 4096 / (2 * np.pi))
+        np.testing.assert_array_equal([buses["right"].goal_ticks(i) for i in range(16)], ticks)
+        state = drv.read_state()["right"]
+        assert state.hand_ok and state.fsr_counts is None  # the LEAP hand has no touch sensors
+        assert state.hand_q_rad.shape == (16,)
+        np.testing.assert_allclose(state.hand_active_q_rad, q_hand, atol=0.01)
+        assert len(apis[cfg.xarm.ip["left"]].sent) == 50
+        drv.stop()  # the arms e-stop, the hands hold where they are
+        assert all("emergency_stop" in a.calls for a in apis.values())
+        held = [buses["left"].present_ticks(i) for i in range(16)]
+        assert abs(np.array([buses["left"].goal_ticks(i) for i in range(16)]) - held).max() <= 2
+        drv.disconnect()
+        assert all(buses["right"].table(i)[64] == 0 for i in range(16))  # torque off at the end
+    finally:
+        for b in buses.values():
+            b.stop()
+
+
+def test_a_robot_file_must_name_hardware_its_backend_can_drive(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import yaml
+    from robot_files import xarm7_leap
+
+    spec = yaml.safe_load(xarm7_leap(tmp_path).read_text())
+    for hand in spec["hands"].values():
+        del hand["hardware"]
+    (tmp_path / "no_hands.yaml").write_text(yaml.safe_dump(spec | {"name": "no-hands"}))
+    with pytest.raises(DriverError, match=r"no hardware backend for its left hand: set hands.left.hardware"):
+        HardwareDriver(RobotDriverConfig(backend="hardware", robot=str(tmp_path / "no_hands.yaml")))
+    spec["arm"]["hardware"] = "ur-rtde"
+    (tmp_path / "ur_xarm.yaml").write_text(yaml.safe_dump(spec | {"name": "ur-xarm"}))
+    with pytest.raises(DriverError, match="has 7 joints; its hardware ur-rtde drives 6-joint arms"):
+        HardwareDriver(RobotDriverConfig(backend="hardware", robot=str(tmp_path / "ur_xarm.yaml")))

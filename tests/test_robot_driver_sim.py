@@ -363,13 +363,3 @@ def test_a_robot_file_robot_is_simulated_with_its_joints_sensors_and_limits(tmp_
         np.testing.assert_allclose(T_ee[:3, :3], sim.data.xmat[base.id].reshape(3, 3) @ R_op, atol=1e-9)
     finally:
         sim.disconnect()
-
-
-def test_the_hardware_backend_refuses_another_robot(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from robot_files import xarm7_leap
-
-    from bunny_services.robot_driver.drivers.base import DriverError
-    from bunny_services.robot_driver.drivers.hardware import HardwareDriver
-
-    with pytest.raises(DriverError, match="drives the xarm7-ability robot only"):
-        HardwareDriver(RobotDriverConfig(robot=str(xarm7_leap(tmp_path)), backend="hardware"))

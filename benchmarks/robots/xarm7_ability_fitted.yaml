@@ -8,6 +8,7 @@ name: xarm7-ability-fitted
 description: UFactory xArm7 + PSYONIC Ability hand (large), bimanual, fitted collision spheres
 arm:
   urdf: builtin:arm
+  hardware: xarm
   base_link: link_base
   flange_link: link7
   joints: [joint1, joint2, joint3, joint4, joint5, joint6, joint7]
@@ -21,6 +22,7 @@ arm:
 hands:
   right:
     urdf: builtin:hand
+    hardware: ability
     base_link: base
     # The real hand's wire order: index, middle, ring, pinky, thumb flexor, thumb rotator.
     joints: [index_q1, middle_q1, ring_q1, pinky_q1, thumb_q2, thumb_q1]
@@ -77,6 +79,7 @@ hands:
              pinky_q1: {velocity_rad_s: 6.0}, thumb_q2: {velocity_rad_s: 6.0}, thumb_q1: {velocity_rad_s: 6.0}}
   left:
     urdf: builtin:hand
+    hardware: ability
     base_link: base
     # The real hand's wire order: index, middle, ring, pinky, thumb flexor, thumb rotator.
     joints: [index_q1, middle_q1, ring_q1, pinky_q1, thumb_q2, thumb_q1]

@@ -96,8 +96,28 @@ class AbilityHandConfig(_Section):
     reconnect_period_s: float = Field(default=0.5, gt=0)
 
 
+class URConfig(_Section):
+    """Universal Robots arms (the robot file's ``arm.hardware: ur-rtde``): ur-rtde's RTDE, script and
+    dashboard ports of each controller."""
+
+    host: dict[Side, str] = Field(default_factory=lambda: both_sides("192.168.1.102", "192.168.1.101"))
+
+
+class LeapHandConfig(_Section):
+    """LEAP hands (``hands.<side>.hardware: leap-dynamixel``): Dynamixel motors on one USB adapter per hand."""
+
+    port: dict[Side, str] = Field(default_factory=lambda: both_sides("/dev/ttyUSB1", "/dev/ttyUSB0"))
+    baudrate: int = Field(default=4_000_000, gt=0)
+    ids: list[int] | None = Field(default=None, description="Motor id of each actuated joint, wire order "
+                                  "(None: 0, 1, 2, ...)")
+    current_limit_ma: float = Field(default=350.0, gt=0, le=1750, description="Current-based position "
+                                    "control: the motors' goal current (the LEAP hand's usual 350 mA)")
+    reconnect_period_s: float = Field(default=0.5, gt=0)
+
+
 class RobotDriverConfig(ServiceConfig):
-    backend: str = Field(default="mujoco", description="mujoco (simulation) or hardware (xArm7 + Ability hands)")
+    backend: str = Field(default="mujoco", description="mujoco (simulation) or hardware (the robot file's "
+                         "arm and hand backends: xArm7, UR e-Series, Ability hand, LEAP hand)")
     sides: list[Side] = Field(default_factory=lambda: list(SIDES), min_length=1, max_length=2)
     control_hz: float = Field(default=200.0, ge=50, le=1000, description="Safety filter and command rate")
     apply_on_arrival: bool = Field(
@@ -109,6 +129,8 @@ class RobotDriverConfig(ServiceConfig):
     sim: SimConfig = Field(default_factory=SimConfig)
     xarm: XArmConfig = Field(default_factory=XArmConfig)
     hand: AbilityHandConfig = Field(default_factory=AbilityHandConfig)
+    ur: URConfig = Field(default_factory=URConfig)
+    leap: LeapHandConfig = Field(default_factory=LeapHandConfig)
 
     @model_validator(mode="after")
     def _rates(self) -> RobotDriverConfig:

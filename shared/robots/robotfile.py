@@ -77,6 +77,13 @@ class SimGains(_Strict):
     damping_nms_per_rad: float | list[float]
 
 
+#: Real-hardware backends of the robot-driver (services/robot_driver/drivers/): xarm (xarm-python-sdk),
+#: ur-rtde (Universal Robots e-Series, servoJ), ability (PSYONIC's serial protocol), leap-dynamixel
+#: (the LEAP hand's Dynamixel motors, motor i = joint i of the wire order).
+ArmHardware = Literal["xarm", "ur-rtde"]
+HandHardware = Literal["ability", "leap-dynamixel"]
+
+
 class ArmSpec(_Strict):
     """The arm: a serial chain of 6 or 7 joints from ``base_link`` to ``flange_link``."""
 
@@ -87,6 +94,8 @@ class ArmSpec(_Strict):
     home_rad: list[float] = Field(description="Where the arm starts and returns to, in wire order")
     limits: dict[str, JointOverride] = Field(default_factory=dict)
     sim: SimGains
+    hardware: ArmHardware | None = Field(default=None, description="The robot-driver's hardware backend for "
+                                         "this arm (None: simulation only)")
 
 
 class MimicJoint(_Strict):
@@ -181,6 +190,8 @@ class HandSpec(_Strict):
     haptics: list[HapticMotor] | None = Field(default=None, description="Which sensors feed which glove motor; "
                                               "default: each fingertip (thumb first) its finger's motor, with the "
                                               "sensors and actuated joints on that finger")
+    hardware: HandHardware | None = Field(default=None, description="The robot-driver's hardware backend for "
+                                          "this hand (None: simulation only)")
 
     @property
     def sensor_links(self) -> list[tuple[TouchSensor | None, str]]:

@@ -8,6 +8,7 @@ name: ur5e-leap
 description: Universal Robots UR5e + LEAP hand, bimanual
 arm:
   urdf: ${BUNNY_UR5E_DIR}/ur5e.urdf
+  hardware: ur-rtde
   base_link: base_link
   flange_link: ee_link
   joints: [shoulder_pan_joint, shoulder_lift_joint, elbow_joint, wrist_1_joint, wrist_2_joint, wrist_3_joint]
@@ -21,6 +22,7 @@ arm:
 hands:
   right:
     urdf: leap_hand/leap_hand_right.urdf
+    hardware: leap-dynamixel
     base_link: base
     joints: ["0", "1", "2", "3", "4", "5", "6", "7", "8", "9", "10", "11", "12", "13", "14", "15"]
     fingertips: [thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head]
@@ -45,6 +47,7 @@ hands:
             approach_thumb_deg: [0.0, 0.0, 0.0, 0.0]}
   left:
     urdf: leap_hand/leap_hand_left.urdf
+    hardware: leap-dynamixel
     base_link: base
     joints: ["0", "1", "2", "3", "4", "5", "6", "7", "8", "9", "10", "11", "12", "13", "14", "15"]
     fingertips: [thumb_tip_head, index_tip_head, middle_tip_head, ring_tip_head]

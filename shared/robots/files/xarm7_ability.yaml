@@ -5,6 +5,7 @@ name: xarm7-ability
 description: UFactory xArm7 + PSYONIC Ability hand (large), bimanual
 arm:
   urdf: builtin:arm
+  hardware: xarm
   base_link: link_base
   flange_link: link7
   joints: [joint1, joint2, joint3, joint4, joint5, joint6, joint7]
@@ -15,6 +16,7 @@ arm:
 hands:
   right:
     urdf: builtin:hand
+    hardware: ability
     base_link: base
     # The real hand's wire order: index, middle, ring, pinky, thumb flexor, thumb rotator.
     joints: [index_q1, middle_q1, ring_q1, pinky_q1, thumb_q2, thumb_q1]
@@ -69,6 +71,7 @@ hands:
     sim: {kp_nm_per_rad: 4.0, damping_nms_per_rad: 0.05}
   left:
     urdf: builtin:hand
+    hardware: ability
     base_link: base
     # The real hand's wire order: index, middle, ring, pinky, thumb flexor, thumb rotator.
     joints: [index_q1, middle_q1, ring_q1, pinky_q1, thumb_q2, thumb_q1]

@@ -6,6 +6,7 @@ name: xarm7-inspire
 description: UFactory xArm7 + Inspire RH56 hand, bimanual
 arm:
   urdf: builtin:arm
+  hardware: xarm
   base_link: link_base
   flange_link: link7
   joints: [joint1, joint2, joint3, joint4, joint5, joint6, joint7]
