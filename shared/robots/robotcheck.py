@@ -219,6 +219,7 @@ def check(robot: Robot, spheres: bool = True, reach: bool = True) -> CheckReport
     spec = robot.spec
     out = CheckReport(spec.name, str(robot.file))
     out.parts["arm"] = _part_table(robot.arm["right"], spec.arm.home_rad)
+    out.parts["arm"]["hardware"] = spec.arm.hardware
     for side in SIDES:
         table = _part_table(robot.hands[side])
         h = spec.hands[side]
@@ -226,7 +227,7 @@ def check(robot: Robot, spheres: bool = True, reach: bool = True) -> CheckReport
         glove = {f.finger: {"sensors": [names[i] for i in f.sensors], "joints": [joints[j] for j in f.joints]}
                  for f in haptic_fingers(robot, side)}
         table.update(fingertips=h.fingertips, touch_sensors=[s.name for s in h.touch_sensors],
-                     vectors=[v.model_dump() for v in h.vectors], scale=h.scale, glove=glove)
+                     vectors=[v.model_dump() for v in h.vectors], scale=h.scale, glove=glove, hardware=h.hardware)
         ratio = open_hand_ratio(robot, side)
         table["open_hand_ratio"] = round(ratio, 3)
         if not 0.67 <= h.scale / ratio <= 1.5:
@@ -261,7 +262,8 @@ def render(report: CheckReport) -> str:
     lines = [f"robot {report.name} ({report.file})"]
     for label, part in report.parts.items():
         lines.append(f"\n{label}: {part['urdf']}  base {part['base_link']}"
-                     + (f" -> flange {part['tip_link']}" if part.get("tip_link") else ""))
+                     + (f" -> flange {part['tip_link']}" if part.get("tip_link") else "")
+                     + f"  hardware {part.get('hardware') or 'none (simulation only)'}")
         lines.append(f"  {'joint':<28} {'lower':>8} {'upper':>8} {'vel':>6}" + ("   home" if label == "arm" else ""))
         for row in part["joints"]:
             home = f" {row['home_rad']:>7.3f}" if "home_rad" in row else ""
