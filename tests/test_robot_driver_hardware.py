@@ -313,7 +313,10 @@ def test_the_hardware_backend_drives_the_devices_a_robot_file_names_an_xarm_with
         held = [buses["left"].present_ticks(i) for i in range(16)]
         assert abs(np.array([buses["left"].goal_ticks(i) for i in range(16)]) - held).max() <= 2
         drv.disconnect()
-        assert all(buses["right"].table(i)[64] == 0 for i in range(16))  # torque off at the end
+        deadline = time.monotonic() + 1.0  # torque off at the end (a sync write: the fake applies it a moment later)
+        while any(buses["right"].table(i)[64] != 0 for i in range(16)) and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert all(buses["right"].table(i)[64] == 0 for i in range(16))
     finally:
         for b in buses.values():
             b.stop()

@@ -84,8 +84,8 @@ def test_connect_sets_current_based_position_mode_gains_and_current_limit_and_en
         assert (bus.value(i, 84, 2), bus.value(i, 82, 2), bus.value(i, 80, 2)) == (700, 0, 150)  # P, I, D
         assert bus.value(i, 64, 1) == 1  # torque on
     assert hand.connected and hand.last is not None
-    hand.close()
-    assert all(bus.value(i, 64, 1) == 0 for i in IDS)  # close lets go
+    hand.close()  # a sync write has no reply: the fake applies it a moment later
+    assert wait_for(lambda: all(bus.value(i, 64, 1) == 0 for i in IDS))  # close lets go
 
 
 def test_connect_holds_the_hand_where_it_is_and_reads_it(bus: FakeDynamixelBus, path: Path) -> None:

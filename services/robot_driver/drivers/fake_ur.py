@@ -343,18 +343,17 @@ class FakeURController:
             with send_lock:
                 conn.sendall(_packet(kind, payload))
 
-        def stream() -> None:
+        def stream(recipe: _Recipe) -> None:
             next_t = time.monotonic()
             while not self._stop.is_set() and sending.is_set():
                 next_t += 1.0 / freq_hz
-                assert outputs is not None
                 with self._lock:
                     values: list[object] = []
-                    for n in outputs.names:
+                    for n in recipe.names:
                         v = self._output_value(n)
                         values.extend(v if isinstance(v, tuple) else (v,))
                 try:
-                    send(DATA_PACKAGE, bytes([1]) + outputs.codec.pack(*values))
+                    send(DATA_PACKAGE, bytes([1]) + recipe.codec.pack(*values))
                 except OSError:
                     return
                 time.sleep(max(0.0, next_t - time.monotonic()))
@@ -406,11 +405,10 @@ class FakeURController:
                             inputs[rid] = _Recipe(names, types)
                             send(kind, bytes([rid]) + ",".join(types).encode())
                     elif kind == START:
-                        ok = outputs is not None
-                        send(kind, bytes([1 if ok else 0]))
-                        if ok and not sending.is_set():
+                        send(kind, bytes([1 if outputs is not None else 0]))
+                        if outputs is not None and not sending.is_set():
                             sending.set()
-                            self._spawn(stream)
+                            self._spawn(stream, outputs)
                     elif kind == PAUSE:
                         sending.clear()
                         send(kind, bytes([1]))
@@ -537,7 +535,8 @@ class FakeURProcess:
         return self
 
     def call(self, method: str, *args: object) -> Any:
-        assert self._conn is not None
+        if self._conn is None:
+            raise RuntimeError(f"fake UR on {self.host} is not started")
         self._conn.send((method, args))
         ok, value = self._conn.recv()
         if not ok:

@@ -124,8 +124,7 @@ class URArm:
     # -- the driver's calls
     def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(q_rad, dq_rad_s, effort_nm), 6 each (effort: the controller's target joint moments)."""
-        assert self.ur is not None
-        r = self.ur.receive
+        r = self._connected().receive
         return self._measured_q(), np.array(r.getActualQd(), dtype=float), np.array(r.getTargetMoment(), dtype=float)
 
     def send(self, q_rad: np.ndarray) -> None:
@@ -154,18 +153,18 @@ class URArm:
 
     def release(self) -> None:
         """Unlock a protective stop, start the control script again, and servo on from the measured joints."""
-        assert self.ur is not None
-        if self.ur.receive.isProtectiveStopped():
+        ur = self._connected()
+        if ur.receive.isProtectiveStopped():
             try:
-                self.ur.dashboard.unlockProtectiveStop()
+                ur.dashboard.unlockProtectiveStop()
             except RuntimeError as exc:
                 raise DriverError(f"UR at {self.host}: {exc}") from exc
-            self.ur.dashboard.closeSafetyPopup()
-            if not self._wait(lambda: not self.ur.receive.isProtectiveStopped()):  # type: ignore[union-attr]
+            ur.dashboard.closeSafetyPopup()
+            if not self._wait(lambda: not ur.receive.isProtectiveStopped()):
                 raise DriverError(f"UR at {self.host}: still protective-stopped after unlocking")
-        if not self.ur.control.isProgramRunning():
-            self.ur.control.reuploadScript()
-            if not self._wait(self.ur.control.isProgramRunning):
+        if not ur.control.isProgramRunning():
+            ur.control.reuploadScript()
+            if not self._wait(ur.control.isProgramRunning):
                 raise DriverError(f"UR at {self.host}: the control script did not start again")
         q = self._measured_q()
         with self._lock:
@@ -173,9 +172,13 @@ class URArm:
         self.protective_stopped = False
 
     # -- inside
+    def _connected(self) -> URInterfaces:
+        if self.ur is None:
+            raise DriverError(f"UR at {self.host}: not connected")
+        return self.ur
+
     def _measured_q(self) -> np.ndarray:
-        assert self.ur is not None
-        q = np.array(self.ur.receive.getActualQ(), dtype=float)
+        q = np.array(self._connected().receive.getActualQ(), dtype=float)
         if q.shape != (6,) or not np.all(np.isfinite(q)):
             self.errors += 1
             raise DriverError(f"UR at {self.host}: measured joints not usable ({q})")
