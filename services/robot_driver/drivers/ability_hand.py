@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import ability_protocol as proto
+from .base import Reopener
 
 log = logging.getLogger("bunny.robot-driver.ability-hand")
 
@@ -35,11 +36,10 @@ class AbilityHand:
         self.baudrate = baudrate
         self.address = address
         self.reply_timeout_s = reply_timeout_s
-        self.reconnect_period_s = reconnect_period_s
+        self._reopener = Reopener(f"hand on {port}", reconnect_period_s, log)
         self._open_serial = open_serial
         self._ser: Any = None
         self._deframer = proto.Unstuffer()
-        self._next_open_s = 0.0
         self.last: proto.HandReply | None = None
         self.counts = {"replies": 0, "bad_frames": 0, "timeouts": 0, "io_errors": 0, "reconnects": 0,
                        "bad_commands": 0}
@@ -93,21 +93,10 @@ class AbilityHand:
             self.counts["io_errors"] += 1
             log.warning("hand on %s failed: %s; reconnecting", self.port, exc)
             self.close()
-            self._next_open_s = time.monotonic() + self.reconnect_period_s
+            self._reopener.failed()
             return None
         self.counts["timeouts"] += 1
         return None
 
     def _try_reopen(self) -> bool:
-        now = time.monotonic()
-        if now < self._next_open_s:
-            return False
-        self._next_open_s = now + self.reconnect_period_s
-        try:
-            self.connect()
-        except Exception as exc:
-            log.debug("hand on %s not back yet: %s", self.port, exc)
-            return False
-        self.counts["reconnects"] += 1
-        log.info("hand on %s reconnected", self.port)
-        return True
+        return self._reopener.attempt(self.connect, self.counts)

@@ -10,6 +10,8 @@ hand: :data:`bunny.robots.HAND_ACTIVE_JOINT_NAMES`, :data:`bunny.robots.HAND_JOI
 
 from __future__ import annotations
 
+import logging
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +31,36 @@ from ..safety import JointLimits
 
 class DriverError(BunnyError, RuntimeError):
     """A backend cannot do what was asked (connect, talk to a device)."""
+
+
+class Reopener:
+    """Reopens a device's failed port at most every ``period_s``: a pulled cable costs the control
+    loop one failed open per period, not one per tick."""
+
+    def __init__(self, what: str, period_s: float, log: logging.Logger) -> None:
+        self.what = what
+        self.period_s = period_s
+        self._log = log
+        self._next_s = 0.0
+
+    def failed(self) -> None:
+        """The port just failed (and was closed): wait a period before the first try."""
+        self._next_s = time.monotonic() + self.period_s
+
+    def attempt(self, open_port: Callable[[], None], counts: dict[str, int], reopened: str = "reconnected") -> bool:
+        """Try ``open_port`` if a period has passed since the last try; True once it opened."""
+        now = time.monotonic()
+        if now < self._next_s:
+            return False
+        self._next_s = now + self.period_s
+        try:
+            open_port()
+        except Exception as exc:
+            self._log.debug("%s not back yet: %s", self.what, exc)
+            return False
+        counts["reconnects"] += 1
+        self._log.info("%s %s", self.what, reopened)
+        return True
 
 
 @dataclass(frozen=True)

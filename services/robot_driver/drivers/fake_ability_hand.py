@@ -11,19 +11,20 @@ from __future__ import annotations
 
 import os
 import select
-import threading
 import time
-import tty
 from pathlib import Path
 
 import numpy as np
 
 from . import ability_protocol as proto
+from .fake_pty import FakePtyDevice
 
 
-class FakeAbilityHand:
+class FakeAbilityHand(FakePtyDevice):
+    thread_name = "fake-ability-hand"
+
     def __init__(self, path: str | Path, *, tau_s: float = 0.02) -> None:
-        self.path = Path(path)
+        super().__init__(path)
         self.tau_s = tau_s
         self.q_deg = np.zeros(6)
         self.target_deg = np.zeros(6)
@@ -31,45 +32,6 @@ class FakeAbilityHand:
         self.commands = 0
         self.bad_frames = 0
         self.last_command_deg: np.ndarray | None = None
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()
-
-    # -- plug / unplug
-    def start(self) -> FakeAbilityHand:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        self._master, self._slave = master, slave
-        tmp = self.path.with_suffix(".tmp")
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to(os.ttyname(slave))
-        tmp.replace(self.path)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, args=(master,), name="fake-ability-hand", daemon=True)
-        self._thread.start()
-        return self
-
-    def unplug(self) -> None:
-        """Close the pty: the host's next read or write fails, as with a pulled USB cable."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                os.close(fd)
-        self._master = self._slave = None
-
-    def stop(self) -> None:
-        self.unplug()
-        self.path.unlink(missing_ok=True)
-
-    def __enter__(self) -> FakeAbilityHand:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- the device
     def _serve(self, master: int) -> None:

@@ -36,12 +36,12 @@ from __future__ import annotations
 import math
 import os
 import select
-import threading
 import time
-import tty
 from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
+
+from .fake_pty import FakePtyDevice
 
 HEADER = b"\xff\xff\xfd\x00"
 STATUS = 0x55
@@ -206,10 +206,13 @@ class _Motor:
         self.set(PRESENT_CURRENT, 2, round(current_ma), signed=True)
 
 
-class FakeDynamixelBus:
+class FakeDynamixelBus(FakePtyDevice):
+    thread_name = "fake-dynamixel"
+    nonblocking = True
+
     def __init__(self, path: str | Path, ids: Iterable[int] = range(16), *, tau_s: float = 0.02,
                  absent_ids: Iterable[int] = (), initial_ticks: int = 2048) -> None:
-        self.path = Path(path)
+        super().__init__(path)
         self.tau_s = tau_s
         self._motors = {i: _Motor(i, initial_ticks) for i in ids}
         #: Motors that do not answer (mutable: a motor may drop off mid-run).
@@ -218,52 +221,13 @@ class FakeDynamixelBus:
         self.bad_packets = 0  # bad CRC, impossible length, truncated
         self.rejected_writes = 0  # writes a motor refused (EEPROM with torque on, read-only, limits)
         self.instructions: deque[int] = deque(maxlen=1000)  # the latest intact packets' instructions
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()
 
-    # -- plug / unplug
-    def start(self) -> FakeDynamixelBus:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        os.set_blocking(master, False)  # never stall on a host that stopped reading
-        self._master, self._slave = master, slave
-        tmp = self.path.with_suffix(".tmp")
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to(os.ttyname(slave))
-        tmp.replace(self.path)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, args=(master,), name="fake-dynamixel", daemon=True)
-        self._thread.start()
-        return self
-
-    def unplug(self) -> None:
-        """Close the pty: the host's next read or write fails, as with a pulled USB cable."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                os.close(fd)
-        self._master = self._slave = None
-
+    # -- plug / unplug (start, unplug, stop: FakePtyDevice)
     def power_cycle(self) -> None:
         """Cut and restore the motors' power: torque off, RAM defaults; the EEPROM stays."""
         with self._lock:
             for m in self._motors.values():
                 m.power_up()
-
-    def stop(self) -> None:
-        self.unplug()
-        self.path.unlink(missing_ok=True)
-
-    def __enter__(self) -> FakeDynamixelBus:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- what tests look at
     def table(self, dxl_id: int) -> bytes:

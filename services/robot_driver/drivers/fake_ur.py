@@ -123,6 +123,10 @@ for _i in range(64, 128):
     INPUT_TYPES[f"input_bit_register_{_i}"] = "BOOL"
 
 
+#: Values per variable of the vector types (the others: one).
+_WIDTH = {"VECTOR3D": 3, "VECTOR6D": 6, "VECTOR6INT32": 6, "VECTOR6UINT32": 6}
+
+
 def _struct(types: list[str]) -> struct.Struct:
     return struct.Struct(">" + "".join(_FMT[t] for t in types))
 
@@ -294,7 +298,7 @@ class FakeURController:
             if self.protective_stopped:
                 log.info("fake UR %s: script refused while protective-stopped", self.host)
                 return
-            if "def rtde_control():" in text or "rtde_control" in text:
+            if "rtde_control" in text:
                 self.int_in[0] = 0
                 self._executing = False
                 self.int_out[0] = READY_FOR_CMD
@@ -328,7 +332,7 @@ class FakeURController:
             if name.startswith(prefix):
                 return regs[int(name[len(prefix):])]
         t = OUTPUT_TYPES[name]
-        n = {"VECTOR3D": 3, "VECTOR6D": 6, "VECTOR6INT32": 6, "VECTOR6UINT32": 6}.get(t, 1)
+        n = _WIDTH.get(t, 1)
         zero: object = False if t == "BOOL" else 0
         return zero if n == 1 else (zero,) * n
 
@@ -434,7 +438,7 @@ class FakeURController:
         with self._lock:
             i = 0
             for name, t in zip(recipe.names, recipe.types, strict=True):
-                n = {"VECTOR3D": 3, "VECTOR6D": 6}.get(t, 1)
+                n = _WIDTH.get(t, 1)
                 v = values[i] if n == 1 else values[i:i + n]
                 i += n
                 if name.startswith("input_int_register_"):

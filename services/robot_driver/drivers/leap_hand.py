@@ -33,14 +33,13 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .base import DriverError
+from .base import DriverError, Reopener
 
 if TYPE_CHECKING:
     from dynamixel_sdk import PortHandler, Protocol2PacketHandler
@@ -138,12 +137,11 @@ class LeapHand:
         self.current_limit_ma = current_limit_ma
         self.kp = kp
         self.kd = kd
-        self.reconnect_period_s = reconnect_period_s
+        self._reopener = Reopener(f"LEAP hand on {port}", reconnect_period_s, log)
         self._open_port = open_port if open_port is not None else _open_port
         self._port: Any = None
         self._packet: Any = None
         self._state_read: Any = None
-        self._next_open_s = 0.0
         self._comm_failures = 0  # failed transactions in a row
         self.last: HandReading | None = None
         self.counts = {"reads": 0, "writes": 0, "timeouts": 0, "bad_replies": 0, "io_errors": 0, "reconnects": 0,
@@ -346,21 +344,10 @@ class LeapHand:
             self.counts["io_errors"] += 1
             log.warning("LEAP hand on %s failed: %s; reconnecting", self.port, exc)
         self._close_port()
-        self._next_open_s = time.monotonic() + self.reconnect_period_s
+        self._reopener.failed()
 
     def _try_reopen(self) -> bool:
-        now = time.monotonic()
-        if now < self._next_open_s:
-            return False
-        self._next_open_s = now + self.reconnect_period_s
-        try:
-            self._open_and_set_up()
-        except Exception as exc:
-            log.debug("LEAP hand on %s not back yet: %s", self.port, exc)
-            return False
-        self.counts["reconnects"] += 1
-        log.info("LEAP hand on %s reconnected (torque on again)", self.port)
-        return True
+        return self._reopener.attempt(self._open_and_set_up, self.counts, "reconnected (torque on again)")
 
     def _close_port(self) -> None:
         port, self._port, self._packet, self._state_read = self._port, None, None, None
