@@ -5,6 +5,7 @@
     bunny record discard                   bunny record status [--follow]
     bunny recover recordings/EPISODE.mcap  # after kill -9: a valid file from every completed chunk
     bunny export recordings/*.mcap --out demos.zarr --rate-hz 10
+    bunny export recordings/*.mcap --format lerobot --out demos --fps 10
     bunny report recordings/*.mcap [--json]
 
 Also ``python -m bunny_services.tools.episodes.cli <record|recover|export|report> ...``.
@@ -180,30 +181,44 @@ def recover_cli(argv: Sequence[str] | None = None) -> int:
 # --------------------------------------------------------------------------- export
 def export_cli(argv: Sequence[str] | None = None) -> int:
     from bunny.robots.robotfile import RobotFileError, load_robot
-    from bunny_services.tools.episodes.export import ExportError, export_zarr
+    from bunny_services.tools.episodes.export import MAX_GAP_S, ExportError, export_zarr
+    from bunny_services.tools.episodes.lerobot import export_lerobot
 
     p = argparse.ArgumentParser(prog="bunny export",
-                                description="Episodes -> a zarr training dataset (Diffusion Policy / DP3 layout)")
+                                description="Episodes -> a training dataset: zarr (Diffusion Policy / DP3 layout) "
+                                            "or a LeRobotDataset (v3.0)")
     p.add_argument("files", nargs="+", type=Path)
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--rate-hz", type=float, default=10.0, help="export rate (the paper: 10 Hz)")
+    p.add_argument("--format", choices=("zarr", "lerobot"), default="zarr")
+    p.add_argument("--rate-hz", "--fps", dest="rate_hz", type=float, default=10.0,
+                   help="export rate (the paper: 10 Hz; LeRobot needs a whole number)")
     p.add_argument("--no-images", action="store_true")
     p.add_argument("--image-size", metavar="WxH", help="resize images, e.g. 320x240")
     p.add_argument("--no-tactile", action="store_true")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
+    p.add_argument("--max-gap-s", type=float, default=MAX_GAP_S,
+                   help="the longest hole in a stream filled by interpolation; an episode with a longer one is "
+                        "left out, and said so (default %(default)s)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--robot", metavar="NAME_OR_FILE",
                    help="the robot recorded (default: the one the recorder ran, saved in each episode)")
     args = p.parse_args(argv)
     size = tuple(int(v) for v in args.image_size.lower().split("x")) if args.image_size else None
+    common = dict(images=not args.no_images, image_size=size, tactile=not args.no_tactile, overwrite=args.overwrite,
+                  only_success=args.only_success, max_gap_s=args.max_gap_s)
     try:
         robot = load_robot(args.robot) if args.robot else None
-        rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, images=not args.no_images,
-                          image_size=size, tactile=not args.no_tactile,  # type: ignore[arg-type]
-                          overwrite=args.overwrite, only_success=args.only_success, robot=robot)
+        if args.format == "lerobot":
+            if args.rate_hz != int(args.rate_hz):
+                raise ExportError(f"--fps must be a whole number for LeRobot, not {args.rate_hz:g}")
+            rep = export_lerobot(args.files, args.out, fps=int(args.rate_hz), robot=robot, **common)
+        else:
+            rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, robot=robot, **common)
     except (ExportError, RobotFileError, OSError) as exc:
         print(f"bunny export: {exc}", file=sys.stderr)
         return 1
+    for s in rep.skipped:
+        print(f"bunny export: left out {s['reason']}", file=sys.stderr)
     print(f"{rep.output}: {len(rep.episodes)} episodes, {rep.steps} steps at {args.rate_hz:g} Hz")
     return 0
 

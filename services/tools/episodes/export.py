@@ -4,7 +4,9 @@ Alignment (the paper's appendix): every stream is put on one time grid by its ca
 (``stamp_ns``), ``t_k = t_0 + k / rate_hz`` from the latest first sample to the earliest last
 sample of the required streams (joint states of every recorded side). Joint positions,
 commands and tactile counts are linearly interpolated; images are sample-and-hold (the latest
-frame captured at or before ``t_k``; the first frame before it arrives).
+frame captured at or before ``t_k``; the first frame before it arrives). Nothing is filled across a
+hole longer than ``max_gap_s`` (``MAX_GAP_S``) in a stream the export uses: such an episode is left
+out, and the report says which stream, where and how long (``GapError``).
 
 Layout (zarr format 2, as ``zarr<3`` and DP's ``ReplayBuffer`` read it)::
 
@@ -30,6 +32,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,8 +52,16 @@ FORCE_THRESHOLD = 500.0
 IMPULSE_THRESHOLD = 50.0
 
 
+#: the longest hole in a stream the export fills by interpolation or hold; a longer one skips the episode
+MAX_GAP_S = 0.5
+
+
 class ExportError(BunnyError, ValueError):
     """An episode that cannot be exported (the message says which and why)."""
+
+
+class GapError(ExportError):
+    """A stream of the episode stops for longer than ``max_gap_s`` inside the export window."""
 
 
 @dataclass
@@ -78,6 +89,26 @@ def grid(streams: list[Stream], rate_hz: float) -> np.ndarray:
     step_ns = 1e9 / rate_hz
     n = int(np.floor((t1 - t0) / step_ns + 1e-9)) + 1
     return t0 + np.round(np.arange(n) * step_ns).astype(np.int64)
+
+
+def gaps(stream: Stream, t0_ns: int, t1_ns: int, max_gap_s: float) -> list[tuple[float, float]]:
+    """The holes longer than ``max_gap_s`` in ``stream`` within ``[t0_ns, t1_ns]``: (start s after t0, length s).
+
+    The window's ends count as samples' neighbours: a stream that starts late or ends early has a hole there.
+    """
+    t = stream.t_ns[(stream.t_ns >= t0_ns) & (stream.t_ns <= t1_ns)]
+    edges = np.concatenate([[t0_ns], t, [t1_ns]]).astype(np.int64)
+    d = np.diff(edges)
+    return [(float(edges[i] - t0_ns) * 1e-9, float(d[i]) * 1e-9) for i in np.flatnonzero(d > max_gap_s * 1e9)]
+
+
+def check_gaps(name: str, streams: list[Stream], t: np.ndarray, max_gap_s: float) -> None:
+    """Refuse (``GapError``) to fill any hole longer than ``max_gap_s``: name the stream, where and how long."""
+    found = [f"{s.key} stops {start:.2f} s in for {length:.2f} s" for s in streams
+             for start, length in gaps(s, int(t[0]), int(t[-1]), max_gap_s)]
+    if found:
+        raise GapError(f"{name}: {'; '.join(found)} (longer than the {max_gap_s:g} s the export fills; "
+                       "raise max_gap_s to fill it anyway)")
 
 
 def interp(t_ns: np.ndarray, stream: Stream, values: np.ndarray) -> np.ndarray:
@@ -128,13 +159,18 @@ def recorded_robot(ep: EpisodeFile) -> Robot:
 
 
 def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
-          image_size: tuple[int, int] | None = None, tactile: bool = True, robot: Robot | None = None) -> Aligned:
+          image_size: tuple[int, int] | None = None, tactile: bool = True, robot: Robot | None = None,
+          max_gap_s: float = MAX_GAP_S) -> Aligned:
     robot = robot if robot is not None else recorded_robot(ep)
     sides = _sides(ep)
     if not sides:
         raise ExportError(f"{ep.path.name}: no joint states recorded")
     states = [ep.streams[keys.JOINT_STATE(side=s).key] for s in sides]
     t = grid(states, rate_hz)
+    used = [*states, *(a for s in sides for part in ("arm", "hand") if (a := _action_stream(ep, s, part)))]
+    used += [ep.streams[k] for s in sides if tactile and (k := keys.TACTILE(side=s).key) in ep.streams]
+    used += [s for s in ep.streams.values() if images and s.schema == "bunny.CameraFrame"]
+    check_gaps(ep.path.name, used, t, max_gap_s)
     state_cols, state_names = [], []
     action_cols, action_names = [], []
     columns: dict[Side, tuple[slice, slice]] = {}
@@ -217,25 +253,39 @@ class ExportReport:
     output: str
     episodes: list[dict[str, Any]]
     steps: int
+    #: episodes left out, each ``{"file", "reason"}`` (a gap longer than ``max_gap_s``)
+    skipped: list[dict[str, str]] = field(default_factory=list)
 
 
-def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, images: bool = True,
-                image_size: tuple[int, int] | None = None, tactile: bool = True,
-                overwrite: bool = False, only_success: bool = False, robot: Robot | None = None) -> ExportReport:
-    import zarr
-
-    output = Path(output)
-    if output.exists() and not overwrite:
-        raise FileExistsError(f"{output} exists (use --overwrite)")
-    aligned: list[tuple[EpisodeFile, Aligned]] = []
+def aligned_episodes(paths: list[Path], skipped: list[dict[str, str]], *, only_success: bool = False,
+                     **align_kw: Any) -> Iterator[tuple[EpisodeFile, Aligned]]:
+    """Each episode aligned, one at a time; one with a gap is logged, appended to ``skipped`` and left out."""
     for path in paths:
         ep = read_episode(path)
         if only_success and ep.success is not True:
             log.info("skipping %s (success=%s)", path, ep.success)
             continue
-        aligned.append((ep, align(ep, rate_hz, images=images, image_size=image_size, tactile=tactile, robot=robot)))
+        try:
+            yield ep, align(ep, **align_kw)
+        except GapError as exc:
+            log.warning("skipping %s", exc)
+            skipped.append({"file": ep.path.name, "reason": str(exc)})
+
+
+def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, images: bool = True,
+                image_size: tuple[int, int] | None = None, tactile: bool = True,
+                overwrite: bool = False, only_success: bool = False, robot: Robot | None = None,
+                max_gap_s: float = MAX_GAP_S) -> ExportReport:
+    import zarr
+
+    output = Path(output)
+    if output.exists() and not overwrite:
+        raise FileExistsError(f"{output} exists (use --overwrite)")
+    skipped: list[dict[str, str]] = []
+    aligned = list(aligned_episodes(paths, skipped, only_success=only_success, rate_hz=rate_hz, images=images,
+                                    image_size=image_size, tactile=tactile, robot=robot, max_gap_s=max_gap_s))
     if not aligned:
-        raise ExportError("no episode to export")
+        raise ExportError("no episode to export" + "".join(f"; {s['reason']}" for s in skipped))
     first = aligned[0][1]
     for ep, a in aligned[1:]:
         if a.state_names != first.state_names or a.action_names != first.action_names:
@@ -268,4 +318,4 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
                     "points_columns": ["x_m", "y_m", "z_m", "force_active", "impulse_active"],
                     "sites": first.tactile_sites},
     })
-    return ExportReport(str(output), episodes, int(ends[-1]))
+    return ExportReport(str(output), episodes, int(ends[-1]), skipped)

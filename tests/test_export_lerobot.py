@@ -1,0 +1,229 @@
+"""`bunny export --format lerobot`: recorded episodes -> a LeRobotDataset that the real `lerobot` loads.
+
+The episodes are written by the recorder's own writer with known signals; what the dataset must
+hold is computed here from the messages themselves. The real lerobot (in a venv of its own: its
+torch pins are not the project's) reads the dataset through ``tests/lerobot_reader/read.py``;
+``BUNNY_LEROBOT_PYTHON`` names its Python (``.ci/run`` makes it; default ``.venv-lerobot``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bunny import keys
+from bunny.messages import ArmJointCommand, CameraFrame, HandJointCommand, JointState, TactileFrame
+from bunny_services.recorder.writer import EpisodeWriter, Item, WriterSettings
+from bunny_services.tools.episodes.cli import export_cli
+from bunny_services.tools.episodes.export import ExportError
+from bunny_services.tools.episodes.lerobot import export_lerobot
+
+T0_NS = 1_700_000_000_000_000_000
+W, H = 64, 48
+READER = Path(__file__).parent / "lerobot_reader" / "read.py"
+LEROBOT_PYTHON = Path(os.environ.get("BUNNY_LEROBOT_PYTHON",
+                                     Path(__file__).parents[1] / ".venv-lerobot" / "bin" / "python"))
+
+
+def q0_of(t_s: float, episode: int) -> float:
+    """Left joint1's known course: a slow sine, its phase per episode."""
+    return 0.5 * np.sin(2 * np.pi * 0.5 * t_s + episode)
+
+
+def picture(j: int) -> np.ndarray:
+    """Camera frame j: a horizontal ramp whose brightness steps with j (what the video must keep)."""
+    x = np.linspace(0, 60, W)[None, :, None]
+    return np.broadcast_to(x + 3 * j, (H, W, 3)).astype(np.uint8)  # j <= 61 here: never clipped
+
+
+def jpeg(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def record(path: Path, episode: int, *, duration_s: float = 2.0, task: str = "pick-place",
+           success: bool = True, hole_s: tuple[float, float] | None = None) -> Path:
+    """An episode as the recorder writes it: joint states, applied commands and left tactile at 100 Hz,
+    a 30 Hz camera. ``hole_s``: the joint states stop from ``hole_s[0]`` for ``hole_s[1]`` seconds."""
+    w = EpisodeWriter(path, WriterSettings(min_free_disk_bytes=0, foxglove=False, queue_max_messages=100_000))
+    w.start({"episode": {"task": task}})
+    for i in range(int(duration_s * 100) + 1):
+        t_ns = T0_NS + i * 10_000_000
+        t_s = i * 0.01
+        for side in ("left", "right"):
+            q = np.zeros(7)
+            q[0] = q0_of(t_s, episode) if side == "left" else -0.2
+            if not (hole_s and hole_s[0] <= t_s < hole_s[0] + hole_s[1]):
+                w.submit(Item(keys.JOINT_STATE(side=side).key, JointState(
+                    side=side, stamp_ns=t_ns, seq=i, arm_q_rad=q, arm_dq_rad_s=np.zeros(7),
+                    arm_effort_nm=np.zeros(7), hand_q_rad=np.full(10, 0.2), hand_dq_rad_s=np.zeros(10),
+                    hand_effort=np.zeros(10)), None, t_ns))
+            w.submit(Item(keys.APPLIED_ARM(side=side).key, ArmJointCommand(side=side, stamp_ns=t_ns, q_rad=q + 0.1),
+                          None, t_ns))
+            w.submit(Item(keys.APPLIED_HAND(side=side).key, HandJointCommand(
+                side=side, stamp_ns=t_ns, q_active_rad=np.full(6, 0.3), q_full_rad=np.full(10, 0.3)), None, t_ns))
+        force = np.zeros(30, np.uint16)
+        force[0] = 1000 * t_s
+        w.submit(Item(keys.TACTILE(side="left").key, TactileFrame(side="left", stamp_ns=t_ns, seq=i, fsr_counts=force),
+                      None, t_ns))
+    for j in range(int(duration_s * 30) + 1):
+        t_ns = T0_NS + j * 33_333_333
+        w.submit(Item(keys.CAMERA(name="front").key, CameraFrame(
+            camera="front", stamp_ns=t_ns, seq=j, encoding="png", width_px=W, height_px=H, data=jpeg(picture(j))),
+            None, t_ns))
+    w.finish({"episode_result": {"success": json.dumps(success)}})
+    return path
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    d = tmp_path_factory.mktemp("rec")
+    return [record(d / "a.mcap", 0), record(d / "b.mcap", 1, duration_s=1.5, task="handover", success=False)]
+
+
+@pytest.fixture(scope="module")
+def dataset(episodes: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("ds") / "demos"
+    export_lerobot(episodes, root, fps=10)
+    return root
+
+
+# ----------------------------------------------------------------------------- the files
+def test_info_declares_the_robots_features_at_the_fps(dataset: Path) -> None:
+    info = json.loads((dataset / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10 and info["robot_type"] == "xarm7-ability"
+    assert info["total_episodes"] == 2 and info["total_frames"] == 21 + 16 and info["total_tasks"] == 2
+    f = info["features"]
+    assert f["observation.state"]["shape"] == [34] and f["observation.state"]["names"][:2] == ["left/joint1",
+                                                                                              "left/joint2"]
+    assert f["action"]["shape"] == [26] and "right/joint7" in f["action"]["names"]
+    assert f["observation.tactile"]["shape"] == [30] and f["observation.tactile"]["names"][0].startswith("left/")
+    cam = f["observation.images.front"]
+    assert cam["dtype"] == "video" and cam["shape"] == [H, W, 3] and cam["info"]["video.codec"] == "av1"
+    assert {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(f)
+
+
+def test_rows_are_the_streams_on_the_grid_and_actions_what_was_applied(dataset: Path) -> None:
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(dataset / "data/chunk-000/file-000.parquet").to_pydict()
+    names = json.loads((dataset / "meta/info.json").read_text())["features"]["observation.state"]["names"]
+    first = [i for i, e in enumerate(rows["episode_index"]) if e == 0]
+    assert rows["frame_index"][: len(first)] == list(range(21)) and rows["index"] == list(range(37))
+    assert np.allclose(rows["timestamp"][:21], np.arange(21) / 10)
+    state = np.array(rows["observation.state"])
+    assert np.allclose(state[:21, names.index("left/joint1")], [q0_of(k / 10, 0) for k in range(21)], atol=1e-4)
+    assert np.allclose(state[21:, names.index("left/joint1")], [q0_of(k / 10, 1) for k in range(16)], atol=1e-4)
+    assert np.allclose(np.array(rows["action"])[:, 0], state[:, 0] + 0.1, atol=1e-4)
+    assert np.allclose(np.array(rows["observation.tactile"])[:21, 0], 100 * np.arange(21), atol=1.0)
+    assert set(rows["task_index"][21:]) == {1}
+
+
+def test_episodes_say_where_their_frames_and_video_are_and_where_they_came_from(dataset: Path) -> None:
+    import pyarrow.parquet as pq
+
+    eps = pq.read_table(dataset / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in eps] == [(0, 21), (21, 37)]
+    assert [(e["videos/observation.images.front/from_timestamp"], e["videos/observation.images.front/to_timestamp"])
+            for e in eps] == [(0.0, 2.1), (2.1, 3.7)]
+    assert [e["tasks"] for e in eps] == [["pick-place"], ["handover"]]
+    assert [(e["source_file"], e["success"]) for e in eps] == [("a.mcap", True), ("b.mcap", False)]
+    stats = json.loads((dataset / "meta/stats.json").read_text())
+    assert np.array(stats["observation.images.front"]["mean"]).shape == (3, 1, 1)
+    assert stats["observation.state"]["count"] == [37] and len(stats["observation.state"]["q50"]) == 34
+
+
+# ----------------------------------------------------------------------------- the real lerobot reads it
+@pytest.fixture(scope="module", params=["torchcodec", "pyav"])
+def seen(dataset: Path, tmp_path_factory: pytest.TempPathFactory,
+         request: pytest.FixtureRequest) -> tuple[dict, dict]:  # type: ignore[type-arg]
+    """What lerobot reads, through each of its video decoders (torchcodec, its default, needs FFmpeg's libraries)."""
+    if not LEROBOT_PYTHON.exists():
+        pytest.skip(f"no lerobot venv at {LEROBOT_PYTHON} (see .ci/run)")
+    out = tmp_path_factory.mktemp("seen")
+    frames = ["0", "7", "20", "21", "36"]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(out / "hf")}
+    proc = subprocess.run([str(LEROBOT_PYTHON), str(READER), str(dataset), str(out), request.param, *frames],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads((out / "seen.json").read_text()), dict(np.load(out / "images.npz"))
+
+
+def test_lerobot_loads_it_with_its_features_and_tasks(seen: tuple[dict, dict]) -> None:  # type: ignore[type-arg]
+    s, _ = seen
+    assert s["fps"] == 10 and s["num_episodes"] == 2 and s["num_frames"] == 37
+    assert s["camera_keys"] == ["observation.images.front"] and s["tasks"] == ["pick-place", "handover"]
+    assert s["features"]["observation.state"]["shape"] == [34]
+    assert {"observation.state", "action", "observation.tactile", "observation.images.front"} <= set(s["stats_keys"])
+
+
+def test_lerobot_frames_hold_what_the_recording_holds(seen: tuple[dict, dict]) -> None:  # type: ignore[type-arg]
+    s, images = seen
+    by_index = {f["index"]: f for f in s["frames"]}
+    for index, episode, k in ((0, 0, 0), (7, 0, 7), (20, 0, 20), (21, 1, 0), (36, 1, 15)):
+        f = by_index[index]
+        assert (f["episode_index"], f["frame_index"]) == (episode, k)
+        assert f["timestamp"] == pytest.approx(k / 10)
+        assert f["observation.state"][0] == pytest.approx(q0_of(k / 10, episode), abs=1e-4)
+        assert f["action"][0] == pytest.approx(q0_of(k / 10, episode) + 0.1, abs=1e-4)
+        assert f["task"] == ("pick-place" if episode == 0 else "handover")
+        # the camera frame held at t = k / 10 s: the latest at or before it, j = floor(3 k)
+        expected = picture(int(np.floor(k * 3 + 1e-6))).astype(float)
+        decoded = images[f"{index}/observation.images.front"].astype(float)
+        assert decoded.shape == (H, W, 3)
+        assert np.abs(decoded - expected).mean() < 2.0, f"frame {index}: the video is not the camera's frame"
+        assert np.abs(decoded - picture(int(np.floor(k * 3 + 1e-6)) + 2)).mean() > 4.0  # nor a neighbour's
+
+
+def test_a_torch_dataloader_iterates_every_frame_and_chunks_pad_at_the_end(seen: tuple[dict, dict]) -> None:  # type: ignore[type-arg]
+    s, _ = seen
+    assert sum(b["observation.state"][0] for b in s["batches"]) == 37
+    assert s["batches"][0]["observation.images.front"][1:] == [3, H, W]
+    chunk = s["action_chunk"]  # frame 0 with delta_timestamps {action: 0, 0.1, 0.2, 0.3}
+    assert [a[0] for a in chunk["action"]] == pytest.approx([q0_of(k / 10, 0) + 0.1 for k in range(4)], abs=1e-4)
+    assert chunk["is_pad"] == [False] * 4
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_an_episode_with_a_hole_is_left_out_and_the_report_says_where_and_how_long(
+        episodes: list[Path], tmp_path: Path) -> None:
+    holed = record(tmp_path / "holed.mcap", 2, hole_s=(0.8, 0.7))
+    rep = export_lerobot([episodes[0], holed], tmp_path / "ds", fps=10)
+    assert [e["file"] for e in rep.episodes] == ["a.mcap"] and rep.steps == 21
+    (skip,) = rep.skipped
+    assert skip["file"] == "holed.mcap"
+    assert "bunny/robot/left/state stops 0.79 s in for 0.71 s" in skip["reason"]
+    with pytest.raises(ExportError, match=r"no episode to export.*stops 0\.79 s in for 0\.71 s"):
+        export_lerobot([holed], tmp_path / "none", fps=10)
+    assert not (tmp_path / "none").exists()  # nothing half-written
+    filled = export_lerobot([holed], tmp_path / "filled", fps=10, max_gap_s=1.0)  # a stated, wider limit
+    assert filled.steps == 21 and not filled.skipped
+
+
+def test_odd_image_sizes_and_fractional_fps_are_refused_with_the_fix(episodes: list[Path], tmp_path: Path) -> None:
+    with pytest.raises(ExportError, match="positive whole number"):
+        export_lerobot(episodes, tmp_path / "a", fps=7.5)  # type: ignore[arg-type]
+    with pytest.raises(ExportError, match=r"even sizes \(pass --image-size"):
+        export_lerobot(episodes, tmp_path / "b", image_size=(63, 48))
+    assert not (tmp_path / "b").exists()
+
+
+def test_the_command_line_writes_a_lerobot_dataset_at_30_fps(episodes: list[Path], tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ds"
+    assert export_cli([*map(str, episodes), "--format", "lerobot", "--fps", "30", "--only-success",
+                       "--out", str(out)]) == 0
+    assert "1 episodes, 61 steps at 30 Hz" in capsys.readouterr().out
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["fps"] == 30 and info["total_frames"] == 61
+    assert export_cli([*map(str, episodes), "--format", "lerobot", "--out", str(out)]) == 1  # exists
+    assert "exists (use --overwrite)" in capsys.readouterr().err
