@@ -38,6 +38,8 @@ SERVICES: tuple[ServiceInfo, ...] = (
     ServiceInfo("haptics-driver", "bunny_services.haptics_driver.service",
                 "touch readings -> vibration PWM over serial to the glove", realtime_priority=15),
     ServiceInfo("recorder", "bunny_services.recorder.service", "every stream -> MCAP episodes that open in Foxglove"),
+    ServiceInfo("policy-runner", "bunny_services.policy_runner.service",
+                "a learned policy -> joint targets that arm-control and hand-retarget check and apply", pipeline=False),
     ServiceInfo("monitor", "bunny_services.monitor.service",
                 "which services are alive, their state, counters and loop timing", pipeline=False),
 )

@@ -114,6 +114,10 @@ SIM_SCENE = Topic(f"{ROOT}/sim/scene", m.SceneState, DATA_QOS, "robot-driver (si
                   "50", ("robot-driver",))
 RECORDER_STATUS = Topic(f"{ROOT}/recorder/status", m.EpisodeStatus, BACKGROUND, "recorder", ("bunny record",), "2",
                         ("recorder",))
+POLICY_TARGET = Topic(f"{ROOT}/policy/{{side}}/target", m.PolicyTarget, CONTROL, "policy-runner",
+                      ("arm-control", "hand-retarget", "recorder"), "the policy's rate (10-50)", ("policy-runner",))
+CONTROL_SOURCE = Topic(f"{ROOT}/control/source", m.ControlSource, CONTROL, "arm-control",
+                       ("hand-retarget", "policy-runner", "recorder"), "1 and on change", ("arm-control",))
 #: The published emergency stop: anyone may stop the robot; only a request releases it.
 ESTOP = Topic(f"{ROOT}/safety/estop", m.EmergencyStop, CONTROL, "any (bunny estop)", ("robot-driver", "recorder"),
               "on demand", (MEMBERS,))
@@ -123,11 +127,13 @@ STATS = Topic(f"{ROOT}/@stats/{{service}}/{{instance}}", m.ServiceStats, BACKGRO
 
 TOPICS: tuple[Topic[m.Message], ...] = (HAND_FRAMES, HAND_COMMAND, ARM_COMMAND, JOINT_STATE, APPLIED_ARM,  # type: ignore[assignment]
                                         APPLIED_HAND, TACTILE, CAMERA, HAPTIC_COMMAND, SIM_SCENE, RECORDER_STATUS,
-                                        ESTOP, STATS)
+                                        POLICY_TARGET, CONTROL_SOURCE, ESTOP, STATS)
 
 # ---------------------------------------------------------------- requests
 ARM_INIT_RPC = Rpc(_rpc("arm-control", "init"), m.ArmInitRequest, m.CommandReply, "arm-control", ("operator",))
 CLUTCH_RPC = Rpc(_rpc("arm-control", "clutch"), m.ClutchRequest, m.CommandReply, "arm-control", ("operator",))
+SOURCE_RPC = Rpc(_rpc("arm-control", "source"), m.SourceRequest, m.CommandReply, "arm-control",
+                 ("operator", "policy-runner"), "operator tools (bunny policy), policy-runner")
 RESET_RPC = Rpc(_rpc("robot-driver", "reset"), m.ResetRequest, m.CommandReply, "robot-driver", ("operator",))
 ESTOP_RPC = Rpc(_rpc("robot-driver", "estop"), m.EmergencyStopRequest, m.CommandReply, "robot-driver", (MEMBERS,),
                 "any (bunny estop)")
@@ -135,10 +141,10 @@ RELEASE_RPC = Rpc(_rpc("robot-driver", "release"), m.ReleaseRequest, m.CommandRe
                   "operator tools (bunny release)")
 CALIBRATE_RPC = Rpc(_rpc("haptics-driver", "calibrate"), m.CalibrateRequest, m.CommandReply, "haptics-driver",
                     ("operator",))
-EPISODE_RPC = Rpc(_rpc("recorder", "episode"), m.EpisodeRequest, m.EpisodeStatus, "recorder", ("operator",),
-                  "bunny record")
+EPISODE_RPC = Rpc(_rpc("recorder", "episode"), m.EpisodeRequest, m.EpisodeStatus, "recorder",
+                  ("operator", "policy-runner"), "bunny record, policy-runner (its rollouts)")
 
-RPCS: tuple[Rpc[m.Message, m.Message], ...] = (ARM_INIT_RPC, CLUTCH_RPC, RESET_RPC, ESTOP_RPC, RELEASE_RPC,  # type: ignore[assignment]
+RPCS: tuple[Rpc[m.Message, m.Message], ...] = (ARM_INIT_RPC, CLUTCH_RPC, SOURCE_RPC, RESET_RPC, ESTOP_RPC, RELEASE_RPC,  # type: ignore[assignment]
                                                CALIBRATE_RPC, EPISODE_RPC)
 
 

@@ -251,6 +251,51 @@ class ClutchRequest(Message):
     engaged: bool
 
 
+ControlSourceName = Literal["teleop", "policy"]
+
+
+class SourceRequest(Message):
+    """Who drives the arms and hands: the operator (teleop) or a policy (policy-runner's targets); to arm-control."""
+
+    SCHEMA = "bunny.SourceRequest"
+    VERSION = (1, 0)
+    MAX_BYTES = _REQUEST_MAX_BYTES
+
+    source: ControlSourceName
+    policy: Text = Field(default="", description="The policy's name (policy-runner's), when source is policy")
+
+
+class ControlSource(Message):
+    """Who drives now (arm-control decides: on a request, and the operator's clutch takes over from a policy).
+    Published on every change and at 1 Hz; hand-retarget and policy-runner follow it."""
+
+    SCHEMA = "bunny.ControlSource"
+    VERSION = (1, 0)
+    MAX_BYTES = _REQUEST_MAX_BYTES
+
+    stamp_ns: StampNs
+    source: ControlSourceName
+    policy: Text = ""
+    reason: Text = Field(default="", description="Why it last changed (a request, the operator's clutch)")
+    changes: Annotated[int, Field(ge=0)] = Field(default=0, description="Changes since arm-control started")
+
+
+class PolicyTarget(Message):
+    """One side's joint targets from a policy (policy-runner -> arm-control and hand-retarget, which check
+    them like their own: limits, speed, collisions; nothing reaches the robot unchecked)."""
+
+    SCHEMA = "bunny.PolicyTarget"
+    VERSION = (1, 0)
+    MAX_BYTES = _COMMAND_MAX_BYTES
+
+    side: Side
+    stamp_ns: StampNs
+    seq: Seq
+    obs_stamp_ns: StampNs = Field(description="Capture time of the observation it was inferred from")
+    arm_q_rad: ArmVector
+    hand_q_active_rad: Vector = Field(description="The hand's actuated joints, in the robot file's order")
+
+
 class ObjectPlacement(_Model):
     """Where one simulated object starts: position (m) and orientation (quaternion w, x, y, z) in the world."""
 
@@ -386,6 +431,9 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     EpisodeStatus,
     ArmInitRequest,
     ClutchRequest,
+    SourceRequest,
+    ControlSource,
+    PolicyTarget,
     ResetRequest,
     SceneState,
     EmergencyStopRequest,

@@ -39,6 +39,9 @@ class ArmControlCounter(StrEnum):
     SAFETY_BACKOFF = "safety_backoff"  # a step shortened by the collision / singularity checks
     REJECTED_SOLUTION = "rejected_solution"  # a solver result the checks refused
     RESYNC_TO_MEASURED = "resync_to_measured"  # the robot was elsewhere: restarted from it
+    STALE_POLICY_TARGET = "rejected/stale_policy_target"  # a policy target from too old an observation
+    REJECTED_POLICY_TARGET = "rejected/policy_target"  # a policy target not finite or of the wrong size
+    POLICY_CLIPPED = "policy/clipped"  # a policy target outside the joint range or this tick's speed
 
 
 class ArmControlGauge(StrEnum):

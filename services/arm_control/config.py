@@ -136,12 +136,21 @@ class Teleop(_Strict):
                                    "than this are dropped [s]")
 
 
+class PolicyInput(_Strict):
+    """A policy's joint targets (policy-runner's), followed while the control source is ``policy``."""
+
+    max_target_age_s: float = Field(default=0.3, gt=0, description="targets inferred from an observation "
+                                    "older than this are dropped [s]")
+    stale_after_s: float = Field(default=0.3, gt=0, description="no new target for this long: both arms hold [s]")
+
+
 class ArmControlConfig(ServiceConfig):
     weights: Weights = Field(default_factory=Weights)
     terms: Terms = Field(default_factory=Terms)
     safety: Safety = Field(default_factory=Safety)
     solver: SolverConfig = Field(default_factory=SolverConfig)
     teleop: Teleop = Field(default_factory=Teleop)
+    policy: PolicyInput = Field(default_factory=PolicyInput)
     hold_publish_hz: float = Field(default=30.0, gt=0, description="rate of hold commands while not following [Hz]")
     loop_hz: float = Field(default=100.0, gt=0, description="rate of the staleness and hold checks "
                            "(frames are solved as they arrive) [Hz]")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -273,6 +273,34 @@ class ArmController:
         pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
         rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
         return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected)
+
+    def step_joints(self, q_prev: np.ndarray, q_target: np.ndarray, *, dt_s: float,
+                    q_other: np.ndarray | None = None) -> ArmStep:
+        """Towards a joint target (a policy's) through the same safety filter as a solved step: the target
+        clipped to the joint range and this tick's speed bounds, then the longest part of the way whose
+        sphere distances and singularity pass (halving as ``step`` does), else a hold."""
+        q_prev = np.asarray(q_prev, float)
+        n = self.models.fine.model.n_joints
+        if q_prev.shape != (n,) or not np.all(np.isfinite(q_prev)):
+            raise ValueError(f"q_prev must be {n} finite numbers, got {q_prev!r}")
+        q_target = np.asarray(q_target, float)
+        if q_target.shape != (n,) or not np.all(np.isfinite(q_target)):
+            st = self.hold(q_prev, q_other)
+            return replace(st, notes=(f"target not {n} finite numbers: hold",))
+        other_fine, _ = self.other_spheres(q_other)
+        lo, hi = self.bounds(q_prev, dt_s, startup=False)
+        q_goal = np.clip(q_target, lo, hi)
+        c_prev, active_prev = self.checks(q_prev, other_fine)
+        t = 1.0
+        for _ in range(self.config.safety.filter_steps):
+            q_try = q_prev + t * (q_goal - q_prev)
+            c_try, act = self.checks(q_try, other_fine)
+            if self._acceptable(c_try, c_prev):
+                return ArmStep(q_try, None, c_try, t, False, act, float("nan"), float("nan"),
+                               notes=("clipped",) if not np.array_equal(q_goal, q_target) else ())
+            t *= 0.5
+        return ArmStep(q_prev.copy(), None, c_prev, 0.0, False, active_prev, float("nan"), float("nan"),
+                       notes=("no safe part of the way: hold",))
 
     def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float) -> np.ndarray:
         """This frame's goal: the target, or the pose that fraction of the way to it from

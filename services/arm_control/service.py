@@ -1,4 +1,11 @@
-"""Wiring: hand-tracking frames and joint states in, arm joint commands out, init/clutch requests."""
+"""Wiring: hand-tracking frames (or a policy's joint targets) and joint states in, arm joint commands out,
+init/clutch/source requests, the control source out.
+
+The control source says who drives: ``teleop`` (the operator's wrists, the default) or ``policy``
+(policy-runner's ``PolicyTarget``, through the same safety filter as a solved step). A source
+request switches it; the operator's clutch, while a policy drives, takes over at once: the
+policy's targets are ignored from then on and teleop resumes, re-anchored, from where the arms are.
+"""
 
 from __future__ import annotations
 
@@ -16,9 +23,13 @@ from bunny.messages import (
     ArmJointCommand,
     ClutchRequest,
     CommandReply,
+    ControlSource,
+    ControlSourceName,
     HandTrackingFrame,
     JointState,
+    PolicyTarget,
     Side,
+    SourceRequest,
 )
 from bunny.service import Service, main
 from bunny.stat_names import ArmControlCounter as Count
@@ -49,8 +60,17 @@ class ArmControl(Service[ArmControlConfig]):
         self.frames: Latest[HandTrackingFrame] = self.bus.latest(keys.HAND_FRAMES, wake=self._frame_arrived)
         self.states: dict[Side, Latest[JointState]] = {
             s: self.bus.latest(keys.JOINT_STATE(side=s)) for s in SIDES}
+        self.targets: dict[Side, Latest[PolicyTarget]] = {
+            s: self.bus.latest(keys.POLICY_TARGET(side=s), wake=self._frame_arrived) for s in SIDES}
+        self.source_pub = self.bus.publisher(keys.CONTROL_SOURCE)
+        self.source: ControlSourceName = "teleop"
+        self.policy_name, self._source_reason, self._source_changes = "", "start", 0
+        self._last_source_pub_s = 0.0
+        self._last_target_seq: dict[Side, int | None] = {s: None for s in SIDES}
+        self._last_target_s = 0.0
         self.bus.serve(keys.ARM_INIT_RPC, self._on_init)
         self.bus.serve(keys.CLUTCH_RPC, self._on_clutch)
+        self.bus.serve(keys.SOURCE_RPC, self._on_source)
         self.q_cmd: dict[Side, np.ndarray | None] = {s: None for s in SIDES}
         self._last_cmd_s: dict[Side, float] = {s: 0.0 for s in SIDES}
         self._last_seq: int | None = None
@@ -70,9 +90,40 @@ class ArmControl(Service[ArmControlConfig]):
 
     def _on_clutch(self, req: ClutchRequest) -> CommandReply:
         with self._lock:
+            took_over = self.source == "policy"
+            if took_over:  # the operator takes over from the policy, at once
+                self._set_source("teleop", "", "operator clutch")
+                self.counters.inc("source/taken_over")
             state = self.teleop.set_clutch(req.engaged)
         self.counters.inc("requests/clutch")
-        return CommandReply(ok=True, detail=state)
+        return CommandReply(ok=True, detail=f"{state} (taken over from the policy)" if took_over else state)
+
+    def _on_source(self, req: SourceRequest) -> CommandReply:
+        if req.source == "policy" and not req.policy:
+            return CommandReply(ok=False, detail="source policy needs the policy's name")
+        with self._lock:
+            self._set_source(req.source, req.policy if req.source == "policy" else "", "request")
+        self.counters.inc("requests/source")
+        return CommandReply(ok=True, detail=f"{req.source}" + (f" ({req.policy})" if req.policy else ""))
+
+    def _set_source(self, source: ControlSourceName, policy: str, reason: str) -> None:
+        """(Under the lock.) A policy starts from where the arms are; teleop re-anchors where it left them."""
+        if (source, policy) == (self.source, self.policy_name):
+            return
+        if source == "teleop":
+            self.teleop.reanchor_all()
+        else:
+            self._last_target_seq = {s: t.msg.seq if (t := self.targets[s].get()) else None for s in SIDES}
+            self._last_target_s = time.monotonic()
+        self.source, self.policy_name, self._source_reason = source, policy, reason
+        self._source_changes += 1
+        self.log.info("control source: %s%s (%s)", source, f" {policy}" if policy else "", reason)
+        self._publish_source()
+
+    def _publish_source(self) -> None:
+        self._last_source_pub_s = time.monotonic()
+        self.source_pub.put(ControlSource(stamp_ns=time.time_ns(), source=self.source, policy=self.policy_name,
+                                          reason=self._source_reason, changes=self._source_changes))
 
     # -- the loop
     def run(self, stop: threading.Event) -> None:
@@ -83,6 +134,14 @@ class ArmControl(Service[ArmControlConfig]):
         while loop.wait(stop, wake=self._frame_arrived):
             got = self.frames.get()
             now = time.monotonic()
+            if now - self._last_source_pub_s >= 1.0:
+                with self._lock:
+                    self._publish_source()
+            if self.source == "policy":
+                if got is not None:
+                    self._last_seq = got.msg.seq  # frames meanwhile are not followed, nor later replayed
+                self._follow_policy(now)
+                continue
             if got is not None and got.msg.seq != self._last_seq:
                 self._last_seq = got.msg.seq
                 age_s = (time.time_ns() - got.msg.capture_stamp_ns) * 1e-9
@@ -100,6 +159,45 @@ class ArmControl(Service[ArmControlConfig]):
                     now - self._last_hold_s >= 1.0 / self.config.hold_publish_hz:
                 self._last_hold_s = now
                 self._publish_hold(-1)
+
+    def _follow_policy(self, now: float) -> None:
+        """Step each side towards its new policy target; hold while none comes."""
+        fresh = False
+        for s in SIDES:
+            got = self.targets[s].get()
+            if got is None or got.msg.seq == self._last_target_seq[s]:
+                continue
+            self._last_target_seq[s] = got.msg.seq
+            target = got.msg
+            age_s = (time.time_ns() - target.obs_stamp_ns) * 1e-9
+            if age_s > self.config.policy.max_target_age_s:
+                self.counters.inc(per_side(s, Count.STALE_POLICY_TARGET))
+                continue
+            q_prev, q_other = self.q_cmd[s], self.q_cmd[OTHER[s]]
+            if q_prev is None or (q_other is None and self.config.require_other_arm):
+                self.counters.inc("hold/no_joint_state")
+                continue
+            dt = now - self._last_cmd_s[s] if self._last_cmd_s[s] else self.config.safety.dt_s
+            step = self.controllers[s].step_joints(q_prev, target.arm_q_rad, dt_s=dt, q_other=q_other)
+            if step.notes and step.notes[0].startswith("target not"):
+                self.counters.inc(per_side(s, Count.REJECTED_POLICY_TARGET))
+            elif step.backoff < 1.0:
+                self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
+            if "clipped" in step.notes:
+                self.counters.inc(per_side(s, Count.POLICY_CLIPPED))
+            fresh = True
+            self._last_step[s] = step
+            self.q_cmd[s] = step.q_rad
+            self._last_cmd_s[s] = now
+            self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=target.seq,
+                                             q_rad=step.q_rad))
+        self._sync_states()
+        if fresh:
+            self._last_target_s = now
+        elif now - self._last_target_s > self.config.policy.stale_after_s and \
+                now - self._last_hold_s >= 1.0 / self.config.hold_publish_hz:
+            self._last_hold_s = now
+            self._publish_hold(-1)
 
     def _sync_states(self) -> None:
         for s in SIDES:
@@ -163,7 +261,8 @@ class ArmControl(Service[ArmControlConfig]):
                                              q_rad=step.q_rad))
 
     def gauges(self) -> dict[str, float]:
-        g: dict[str, float] = {Gauge.ENGAGED.value: float(self.teleop.state == "engaged")}
+        g: dict[str, float] = {Gauge.ENGAGED.value: float(self.teleop.state == "engaged"),
+                               "source_policy": float(self.source == "policy")}
         for s in SIDES:
             ctl = self.controllers[s]
             g[per_side(s, Gauge.SOLVER_COMPILED)] = float(ctl.dls or ctl.solver.compiled)

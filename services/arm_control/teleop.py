@@ -176,6 +176,10 @@ class TeleopMapper:
             self._reanchor = set(SIDES)
         return self.state
 
+    def reanchor_all(self) -> None:
+        """The arms moved under another source (a policy): re-anchor both sides at the next frame."""
+        self._reanchor = set(SIDES)
+
     def mark_reached(self, side: Side) -> None:
         self.startup[side] = False
 

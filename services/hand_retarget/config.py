@@ -192,6 +192,8 @@ class HandRetargetConfig(ServiceConfig):
     coupling: CouplingLaw | None = Field(default=None, description="Override every hand's coupling law")
     solver: SolverSpec = Field(default_factory=SolverSpec)
     max_frame_age_s: float | None = Field(default=0.25, gt=0, description="Older frames are dropped (None: no check)")
+    policy_max_target_age_s: float = Field(default=0.3, gt=0, description="policy targets inferred from an "
+                                           "observation older than this are dropped [s]")
     max_keypoint_m: float = Field(default=0.5, gt=0, description="Keypoints farther from the wrist "
                                   "are rejected as garbage")
     solve_budget_ms: float = Field(default=1000 / 90, gt=0, description="A solve longer than this is counted "

@@ -70,6 +70,22 @@ class HandChannel:
             return self._hold("untracked")
         return self.step_keypoints(mano21(operator_keypoints(hand.T_wrist_joints, self.spec.side)), stamp_ns)
 
+    def step_joints(self, q_active_target: np.ndarray, stamp_ns: int) -> HandOutput:
+        """A joint target (a policy's) under the same rules as a solved one: finite and of the right size or
+        held, no joint faster than ``max_speed_rad_s``, inside the limits, the coupling for the passive joints.
+        Retargeting later continues from here under the same speed limit."""
+        q = np.asarray(q_active_target, dtype=float)
+        if q.shape != self._q_cmd.shape or not np.all(np.isfinite(q)):
+            return self._hold("non_finite")
+        f = self.spec.filter
+        dt_s = f.max_dt_s if self._last_stamp_ns is None else (stamp_ns - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = stamp_ns
+        self._q_cmd = np.clip(limit_step(self._q_cmd, q, dt_s, f.max_speed_rad_s, f.max_dt_s),
+                              self._lower, self._upper)
+        self._lowpass.reset(self._q_cmd)
+        self.has_command = True
+        return HandOutput(self._q_cmd.copy(), self.retargeter.full_from_active(self._q_cmd), False)
+
     def step_keypoints(self, keypoints_operator: np.ndarray, stamp_ns: int) -> HandOutput:
         """MANO-21 keypoints (21, 3) in the operator hand frame, captured at ``stamp_ns``."""
         kp = np.asarray(keypoints_operator, dtype=float)

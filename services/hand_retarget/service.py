@@ -1,4 +1,9 @@
-"""Wiring: hand-tracking frames in, one joint command per hand out, solve-time statistics."""
+"""Wiring: hand-tracking frames in, one joint command per hand out, solve-time statistics.
+
+While arm-control's control source says ``policy``, the frames are not followed: each hand
+takes policy-runner's ``PolicyTarget`` instead, under the same limits, speed and coupling. When
+the operator takes over (the source says ``teleop`` again) retargeting resumes from there.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +14,9 @@ from collections import deque
 import numpy as np
 
 from bunny import keys
-from bunny.bus import Publisher, Received
+from bunny.bus import Latest, Publisher, Received
 from bunny.logs import RateLimiter, fields
-from bunny.messages import SIDES, HandJointCommand, HandTrackingFrame, Side
+from bunny.messages import SIDES, ControlSource, HandJointCommand, HandTrackingFrame, PolicyTarget, Side
 from bunny.robots.robotfile import Robot, load_robot
 from bunny.service import Service, main
 from bunny.stat_names import HandRetargetGauge as Gauge
@@ -44,8 +49,21 @@ class HandRetarget(Service[HandRetargetConfig]):
         self._budget_s = cfg.solve_budget_ms * 1e-3
         self._lock = threading.Lock()
         self._pending: Received[HandTrackingFrame] | None = None
+        self._pending_targets: dict[Side, PolicyTarget] = {}
         self._wake = threading.Event()
+        self.source: Latest[ControlSource] = self.bus.latest(keys.CONTROL_SOURCE)
         self.bus.subscribe(keys.HAND_FRAMES, self._on_frame)
+        for side in SIDES:
+            self.bus.subscribe(keys.POLICY_TARGET(side=side), self._on_target)
+
+    def _policy_drives(self) -> bool:
+        got = self.source.get()
+        return got is not None and got.msg.source == "policy"
+
+    def _on_target(self, received: Received[PolicyTarget]) -> None:
+        with self._lock:
+            self._pending_targets[received.msg.side] = received.msg
+        self._wake.set()
 
     def _hand(self, robot: Robot, side: Side) -> tuple[HandSpec, str]:
         """The robot file's hand, or the hand file named for the side."""
@@ -70,9 +88,32 @@ class HandRetarget(Service[HandRetargetConfig]):
                 continue
             with self._lock:
                 received, self._pending = self._pending, None
+                targets, self._pending_targets = self._pending_targets, {}
                 self._wake.clear()
+            policy = self._policy_drives()
+            if policy:
+                for target in targets.values():
+                    self._follow(target)
             if received is not None:
-                self._process(received)
+                if policy:
+                    self.counters.inc("frames/not_followed_policy")
+                else:
+                    self._process(received)
+
+    def _follow(self, target: PolicyTarget) -> None:
+        """One policy target for one hand (a non-finite or wrong-sized one holds, counted)."""
+        side = target.side
+        if (time.time_ns() - target.obs_stamp_ns) * 1e-9 > self.config.policy_max_target_age_s:
+            self.counters.inc(f"{side}/rejected_stale_policy_target")
+            return
+        out = self.channels[side].step_joints(target.hand_q_active_rad, target.stamp_ns)
+        if out.reason is not None:
+            self.counters.inc(f"{side}/held_policy_{out.reason}")
+            self._warn(f"{side}/held_policy_{out.reason}", side=side, seq=target.seq)
+        self.counters.inc(f"{side}/policy_targets")
+        if self.channels[side].has_command:
+            self.pubs[side].put(HandJointCommand(side=side, stamp_ns=time.time_ns(), source_seq=target.seq,
+                                                 q_active_rad=out.q_active, q_full_rad=out.q_full))
 
     def _process(self, received: Received[HandTrackingFrame]) -> None:
         max_age = self.config.max_frame_age_s

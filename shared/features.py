@@ -1,0 +1,55 @@
+"""The names of a dataset's and a policy's features, one convention for the export and policy-runner.
+
+``observation.state``: per recorded side, the measured arm joints then every hand joint (passive
+ones included), ``{side}/<joint>``. ``action``: per side, the applied arm joints then the hand's
+actuated joints. ``observation.tactile``: ``{side}/<sensor>``. ``observation.environment_state``
+(simulation): per scene object (not the ee frames), ``<body>/x, y, z`` (m, world) and
+``<body>/qw, qx, qy, qz``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from bunny.frames import quat_wxyz_from_matrix
+from bunny.messages import SceneState, Side
+
+STATE = "observation.state"
+ACTION = "action"
+TACTILE = "observation.tactile"
+ENVIRONMENT = "observation.environment_state"
+IMAGE_PREFIX = "observation.images."
+POSE_FIELDS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+#: SceneState bodies that are the robot's own frames, not objects of the task
+ROBOT_BODIES = frozenset({"left_ee", "right_ee"})
+
+
+def image_key(camera: str) -> str:
+    return f"{IMAGE_PREFIX}{camera}"
+
+
+def scene_objects(scene: SceneState) -> list[str]:
+    return sorted(b.name for b in scene.bodies if b.name not in ROBOT_BODIES)
+
+
+def environment_names(objects: Sequence[str]) -> list[str]:
+    return [f"{o}/{f}" for o in objects for f in POSE_FIELDS]
+
+
+def environment_values(scene: SceneState, objects: Sequence[str]) -> np.ndarray:
+    """Each object's position and orientation (w >= 0) in ``objects``' order."""
+    poses = {b.name: b.T_world_body for b in scene.bodies}
+    missing = [o for o in objects if o not in poses]
+    if missing:
+        raise KeyError(f"the scene has no {', '.join(missing)} (it has {', '.join(sorted(poses))})")
+    out = []
+    for o in objects:
+        T = poses[o]
+        out.append(np.r_[T[:3, 3], quat_wxyz_from_matrix(T[:3, :3])])
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def side_names(side: Side, joints: Sequence[str]) -> list[str]:
+    return [f"{side}/{j}" for j in joints]

@@ -1,0 +1,320 @@
+"""policy-runner: a policy drives the robot through arm-control's and hand-retarget's checks; the clutch takes over.
+
+Policies here are plain Python objects named by ``module:attribute`` (this module). The robot is
+a perfect one on the bus (its state is the last command), so what moves is what the services
+commanded. A LeRobot checkpoint, trained by lerobot's own trainer, runs through the worker in
+``tests/test_export_lerobot.py``'s lerobot venv.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from bunny import keys
+from bunny.bus import CONTROL, Received
+from bunny.features import ACTION, STATE
+from bunny.messages import (
+    ArmJointCommand,
+    ClutchRequest,
+    ControlSource,
+    HandJointCommand,
+    JointState,
+    PolicyTarget,
+    ServiceStats,
+)
+from bunny.robots.robotfile import load_robot
+from bunny.service import ServiceThread
+from bunny_services.arm_control.config import ArmControlConfig
+from bunny_services.arm_control.service import ArmControl
+from bunny_services.hand_retarget.config import HandRetargetConfig
+from bunny_services.hand_retarget.service import HandRetarget
+from bunny_services.policy_runner.config import PolicyRunnerConfig
+from bunny_services.policy_runner.observation import ObservationMap
+from bunny_services.policy_runner.policy import ActionChunks, Feature, PolicyError
+from bunny_services.policy_runner.service import PolicyRunner
+from bunny_services.tools.testing import wait_for
+
+ROBOT = load_robot("xarm7-ability")
+SIDES = ("left", "right")
+Q_HOME = np.array([0.0, -0.3, 0.0, 0.9, 0.0, 1.2, 0.0])
+STATE_NAMES = [f"{s}/{j}" for s in SIDES for j in (*ROBOT.arm[s].joint_names, *ROBOT.hands[s].full_joint_names)]
+ACTION_NAMES = [f"{s}/{j}" for s in SIDES for j in (*ROBOT.arm[s].joint_names, *ROBOT.hands[s].joint_names)]
+LEFT_J1 = ACTION_NAMES.index("left/joint1")
+HAND_MID = {s: (ROBOT.hands[s].lower_rad + ROBOT.hands[s].upper_rad) / 2 for s in SIDES}  # halfway closed
+
+
+class Reach:
+    """Drives left joint1 to +0.3 rad from home and closes both hands halfway; everything else at home."""
+
+    name, fps = "reach", 20.0
+
+    def __init__(self, robot: object = None) -> None:
+        self.inputs = {STATE: Feature(STATE, (len(STATE_NAMES),), tuple(STATE_NAMES))}
+        self.action = Feature(ACTION, (len(ACTION_NAMES),), tuple(ACTION_NAMES))
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    def target(self) -> np.ndarray:
+        a = np.zeros(len(ACTION_NAMES))
+        for s in SIDES:
+            base = ACTION_NAMES.index(f"{s}/joint1")
+            a[base:base + 7] = Q_HOME
+            a[base + 7:base + 13] = HAND_MID[s]
+        a[LEFT_J1] = 0.3
+        return a
+
+    def infer(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        self.calls += 1
+        return np.tile(self.target(), (4, 1))  # a chunk of 4 steps
+
+
+class NaNs(Reach):
+    name = "nans"
+
+    def infer(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.full((2, len(ACTION_NAMES)), np.nan)
+
+
+class Beyond(Reach):
+    name = "beyond"
+
+    def infer(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        a = self.target()
+        a[LEFT_J1] = 9.0  # far outside joint1's range
+        return a
+
+
+class Slow(Reach):
+    name, fps = "slow", 50.0
+
+    def infer(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        time.sleep(0.06)  # 3 periods at 50 Hz
+        return super().infer(observation)
+
+
+class OtherRobot(Reach):
+    name = "other"
+
+    def __init__(self, robot: object = None) -> None:
+        super().__init__(robot)
+        self.inputs = {STATE: Feature(STATE, (2,), ("left/shoulder_pan", "left/elbow"))}
+
+
+def broken(robot: object) -> object:
+    raise PolicyError("this checkpoint is broken on purpose")
+
+
+# ----------------------------------------------------------------------------- pure logic
+def test_ensembled_chunks_weight_the_oldest_most_and_receding_runs_n_steps_then_asks() -> None:
+    ens = ActionChunks("ensemble", ensemble_m=0.5)
+    ens.add(0, np.array([[0.0], [10.0], [20.0]]))
+    assert ens.action(0) == pytest.approx([0.0])
+    ens.add(1, np.array([[1.0], [2.0]]))
+    w = np.exp(-0.5 * np.arange(2))
+    assert ens.action(1) == pytest.approx([(w[0] * 10.0 + w[1] * 1.0) / w.sum()])  # ACT: exp(-m i), oldest i = 0
+    assert ens.action(3) is None  # nothing covers step 3: hold
+    rec = ActionChunks("receding", n_action_steps=2)
+    assert rec.needs_inference(0)
+    rec.add(0, np.array([[0.0], [1.0], [2.0], [3.0]]))
+    assert not rec.needs_inference(1) and rec.action(1) == pytest.approx([1.0])
+    assert rec.needs_inference(2)
+
+
+def test_features_are_matched_to_the_robot_by_name_and_a_mismatch_names_what_the_robot_has() -> None:
+    m = ObservationMap.build(Reach(), ROBOT)
+    assert m.state is not None and m.state[:2] == [("left", "arm", 0), ("left", "arm", 1)]
+    with pytest.raises(PolicyError, match=r"names left/shoulder_pan, left/elbow, which the robot has not; its "
+                                          r"state's joints are left/joint1, left/joint2"):
+        ObservationMap.build(OtherRobot(), ROBOT)
+    unnamed = Reach()
+    unnamed.inputs = {STATE: Feature(STATE, (5,))}
+    with pytest.raises(PolicyError, match="has 5 values and no names; the robot's state's joints are 34"):
+        ObservationMap.build(unnamed, ROBOT)
+    half = Reach()
+    half.action = Feature(ACTION, (3,), ("left/joint1", "left/joint2", "left/joint3"))
+    with pytest.raises(PolicyError, match="drives part of the left side only: it lacks left/joint4"):
+        ObservationMap.build(half, ROBOT)
+
+
+# ----------------------------------------------------------------------------- the runner alone
+class Bench:
+    """A bus with joint states at 100 Hz, a control source saying the policy drives, and what comes out."""
+
+    def __init__(self, router, policy: str) -> None:  # type: ignore[no-untyped-def]
+        self.bus = router.client("bench")
+        self.targets: dict[str, list[PolicyTarget]] = defaultdict(list)
+        self.stats: list[ServiceStats] = []
+        self.lock = threading.Lock()
+        for s in SIDES:
+            self.bus.subscribe(keys.POLICY_TARGET(side=s), self._on_target)
+        self.bus.subscribe(keys.STATS(service="policy-runner", instance="t"), lambda r: self.stats.append(r.msg))
+        self.states = {s: self.bus.publisher(keys.JOINT_STATE(side=s), qos=CONTROL) for s in SIDES}
+        self.source = self.bus.publisher(keys.CONTROL_SOURCE)
+        self.name = policy.rsplit(":", 1)[-1].lower()
+        self.cfg = PolicyRunnerConfig(bus=router.client_config(), instance="t", stats_period_s=0.2,
+                                      policy=f"test_policy_runner:{policy}", start=False)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._feed, daemon=True)
+
+    def _on_target(self, r: Received[PolicyTarget]) -> None:
+        with self.lock:
+            self.targets[r.msg.side].append(r.msg)
+
+    def _feed(self) -> None:
+        seq = 0
+        while not self._stop.wait(0.01):
+            seq += 1
+            for s in SIDES:
+                self.states[s].put(joint_state(s, Q_HOME, np.zeros(10), seq))
+            if seq % 10 == 1:
+                self.source.put(ControlSource(stamp_ns=time.time_ns(), source="policy", policy=self.name))
+
+    def __enter__(self) -> Bench:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def counters(self) -> dict[str, int]:
+        return self.stats[-1].counters if self.stats else {}
+
+
+def joint_state(side: str, q_arm: np.ndarray, q_hand: np.ndarray, seq: int) -> JointState:
+    return JointState(side=side, stamp_ns=time.time_ns(), seq=seq, arm_q_rad=q_arm, arm_dq_rad_s=np.zeros(7),
+                      arm_effort_nm=np.zeros(7), hand_q_rad=q_hand, hand_dq_rad_s=np.zeros(10),
+                      hand_effort=np.zeros(10))
+
+
+@pytest.mark.parametrize("policy, counter", [("NaNs", "rejected/bad_action"), ("Beyond", "rejected/out_of_limits")])
+def test_non_finite_or_out_of_range_actions_are_held_and_counted_never_sent(router, policy: str,  # type: ignore[no-untyped-def]
+                                                                            counter: str) -> None:
+    with Bench(router, policy) as bench, ServiceThread(PolicyRunner, bench.cfg):
+        wait_for(lambda: bench.counters().get(counter, 0) >= 10, timeout_s=10, what=counter)
+        assert bench.counters().get("targets/published", 0) == 0
+    assert not bench.targets["left"] and not bench.targets["right"]
+
+
+def test_inference_slower_than_the_rate_is_counted_and_the_runner_keeps_going(router) -> None:  # type: ignore[no-untyped-def]
+    with Bench(router, "Slow") as bench, ServiceThread(PolicyRunner, bench.cfg):
+        wait_for(lambda: bench.counters().get("inference/over_period", 0) >= 5, timeout_s=10, what="late steps")
+        wait_for(lambda: len(bench.targets["left"]) >= 5, timeout_s=5, what="targets all the same")
+    gauges = bench.stats[-1].gauges
+    assert gauges["inference_ms_p50"] >= 55
+
+
+@pytest.mark.parametrize("policy, why", [("OtherRobot", "which the robot has not"), ("broken", "broken on purpose")])
+def test_a_policy_that_does_not_fit_or_load_leaves_the_runner_up_degraded_and_silent(router, policy: str,  # type: ignore[no-untyped-def]
+                                                                                     why: str, caplog) -> None:
+    with Bench(router, policy) as bench, ServiceThread(PolicyRunner, bench.cfg) as svc:
+        wait_for(lambda: len(bench.stats) >= 3, timeout_s=10, what="stats")
+        assert svc.service.state == "degraded" and why in svc.service.error
+        assert bench.stats[-1].gauges["loaded"] == 0.0 and bench.counters()["policy/load_failed"] == 1
+    assert not bench.targets["left"]
+    assert any(why in r.getMessage() for r in caplog.records)
+
+
+def test_an_unknown_module_or_a_non_policy_is_a_clear_error(router) -> None:  # type: ignore[no-untyped-def]
+    from bunny_services.policy_runner.policy import load_policy
+
+    with pytest.raises(PolicyError, match="does not load: No module named 'no_such_module'"):
+        load_policy("no_such_module:x", robot=ROBOT)
+    with pytest.raises(PolicyError, match="neither a directory .a LeRobot checkpoint. nor module:attribute"):
+        load_policy("/no/such/dir", robot=ROBOT)
+    with pytest.raises(PolicyError, match="is a int, which has not name, fps, inputs"):
+        load_policy("test_policy_runner:LEFT_J1", robot=ROBOT)
+
+
+# ----------------------------------------------------------------------------- through arm-control and hand-retarget
+class PerfectRobot:
+    """State = the last command, published at 100 Hz (arm and hand), like robot-driver's joint states."""
+
+    def __init__(self, router) -> None:  # type: ignore[no-untyped-def]
+        self.bus = router.client("robot")
+        self.q = {s: Q_HOME.copy() for s in SIDES}
+        self.hand = {s: np.zeros(10) for s in SIDES}
+        self.arm_cmds: dict[str, list[ArmJointCommand]] = defaultdict(list)
+        self.hand_cmds: dict[str, list[HandJointCommand]] = defaultdict(list)
+        self.sources: list[ControlSource] = []
+        self.lock = threading.Lock()
+        self.pubs = {s: self.bus.publisher(keys.JOINT_STATE(side=s), qos=CONTROL) for s in SIDES}
+        for s in SIDES:
+            self.bus.subscribe(keys.ARM_COMMAND(side=s), self._on_arm)
+            self.bus.subscribe(keys.HAND_COMMAND(side=s), self._on_hand)
+        self.bus.subscribe(keys.CONTROL_SOURCE, lambda r: self.sources.append(r.msg))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _on_arm(self, r: Received[ArmJointCommand]) -> None:
+        with self.lock:
+            assert np.all(np.isfinite(r.msg.q_rad))
+            self.q[r.msg.side] = r.msg.q_rad
+            self.arm_cmds[r.msg.side].append(r.msg)
+
+    def _on_hand(self, r: Received[HandJointCommand]) -> None:
+        with self.lock:
+            self.hand[r.msg.side] = r.msg.q_full_rad
+            self.hand_cmds[r.msg.side].append(r.msg)
+
+    def _run(self) -> None:
+        seq = 0
+        while not self._stop.wait(0.01):
+            seq += 1
+            with self.lock:
+                for s in SIDES:
+                    self.pubs[s].put(joint_state(s, self.q[s], self.hand[s], seq))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def test_a_policy_drives_through_the_checks_until_the_operator_clutch_takes_over(router) -> None:  # type: ignore[no-untyped-def]
+    robot = PerfectRobot(router)
+    common = {"bus": router.client_config().model_dump(), "stats_period_s": 0.2}
+    arm_cfg = ArmControlConfig.model_validate({**common, "solver": {"codegen": False}})
+    hand_cfg = HandRetargetConfig.model_validate(common)
+    runner_cfg = PolicyRunnerConfig.model_validate({**common, "instance": "t", "policy": "test_policy_runner:Reach"})
+    runner_stats: list[ServiceStats] = []
+    robot.bus.subscribe(keys.STATS(service="policy-runner", instance="t"), lambda r: runner_stats.append(r.msg))
+    try:
+        with ServiceThread(ArmControl, arm_cfg, start_timeout_s=120), ServiceThread(HandRetarget, hand_cfg), \
+                ServiceThread(PolicyRunner, runner_cfg):
+            # the runner asks to drive; arm-control grants it and says so on the control source
+            wait_for(lambda: any(s.source == "policy" and s.policy == "reach" for s in robot.sources),
+                     timeout_s=20, what="the policy to drive")
+            # the left arm goes to joint1 = 0.3 under the speed limit; the hands close halfway
+            wait_for(lambda: abs(robot.q["left"][0] - 0.3) < 1e-3, timeout_s=20, what="left joint1 at the target")
+            wait_for(lambda: bool(robot.hand_cmds["right"]) and np.allclose(
+                robot.hand_cmds["right"][-1].q_active_rad, HAND_MID["right"], atol=1e-3), timeout_s=10,
+                what="the hands at the target")
+            with robot.lock:
+                q1 = [c.q_rad[0] for c in robot.arm_cmds["left"]]
+                assert all(c.source_seq >= 0 for c in robot.arm_cmds["left"][-5:])  # the policy's targets
+            assert np.max(np.diff(q1)) < 0.05  # stepped under arm-control's speed cap, not jumped
+            assert np.allclose(robot.q["right"], Q_HOME, atol=1e-6)
+            # the operator's clutch: the policy stops at once, the arms hold where it left them
+            reply = robot.bus.request(keys.CLUTCH_RPC, ClutchRequest(engaged=False))
+            assert reply.ok and "taken over from the policy" in reply.detail
+            wait_for(lambda: robot.sources[-1].source == "teleop" and robot.sources[-1].reason == "operator clutch",
+                     timeout_s=5, what="the control source back to teleop")
+            wait_for(lambda: runner_stats and runner_stats[-1].gauges["driving"] == 0.0, timeout_s=5,
+                     what="the runner to stop driving")
+            published = runner_stats[-1].counters["targets/published"]
+            time.sleep(0.6)
+            assert runner_stats[-1].counters["targets/published"] == published  # not one more target
+            assert runner_stats[-1].counters["rollouts/taken_over"] == 1
+            with robot.lock:
+                assert all(c.source_seq == -1 for c in robot.arm_cmds["left"][-5:])  # arm-control's holds
+                assert robot.q["left"][0] == pytest.approx(0.3, abs=1e-3)
+    finally:
+        robot.stop()
