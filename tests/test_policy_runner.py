@@ -227,7 +227,7 @@ def test_an_unknown_module_or_a_non_policy_is_a_clear_error(router) -> None:  # 
 
     with pytest.raises(PolicyError, match="does not load: No module named 'no_such_module'"):
         load_policy("no_such_module:x", robot=ROBOT)
-    with pytest.raises(PolicyError, match="neither a directory .a LeRobot checkpoint. nor module:attribute"):
+    with pytest.raises(PolicyError, match=r"neither a directory \(a LeRobot checkpoint\) nor module:attribute"):
         load_policy("/no/such/dir", robot=ROBOT)
     with pytest.raises(PolicyError, match="is a int, which has not name, fps, inputs"):
         load_policy("test_policy_runner:LEFT_J1", robot=ROBOT)
