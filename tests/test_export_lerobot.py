@@ -8,7 +8,6 @@ torch pins are not the project's) reads the dataset through ``tests/lerobot_read
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import subprocess
@@ -16,72 +15,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recorded import LEROBOT_PYTHON, H, W, picture, q0_of, record, toy_pose
 
-from bunny import keys
-from bunny.messages import ArmJointCommand, CameraFrame, HandJointCommand, JointState, TactileFrame
-from bunny_services.recorder.writer import EpisodeWriter, Item, WriterSettings
+from bunny.frames import quat_wxyz_from_matrix
 from bunny_services.tools.episodes.cli import export_cli
 from bunny_services.tools.episodes.export import ExportError
 from bunny_services.tools.episodes.lerobot import export_lerobot
 
-T0_NS = 1_700_000_000_000_000_000
-W, H = 64, 48
 READER = Path(__file__).parent / "lerobot_reader" / "read.py"
-LEROBOT_PYTHON = Path(os.environ.get("BUNNY_LEROBOT_PYTHON",
-                                     Path(__file__).parents[1] / ".venv-lerobot" / "bin" / "python"))
-
-
-def q0_of(t_s: float, episode: int) -> float:
-    """Left joint1's known course: a slow sine, its phase per episode."""
-    return 0.5 * np.sin(2 * np.pi * 0.5 * t_s + episode)
-
-
-def picture(j: int) -> np.ndarray:
-    """Camera frame j: a horizontal ramp whose brightness steps with j (what the video must keep)."""
-    x = np.linspace(0, 60, W)[None, :, None]
-    return np.broadcast_to(x + 3 * j, (H, W, 3)).astype(np.uint8)  # j <= 61 here: never clipped
-
-
-def jpeg(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="PNG")
-    return buf.getvalue()
-
-
-def record(path: Path, episode: int, *, duration_s: float = 2.0, task: str = "pick-place",
-           success: bool = True, hole_s: tuple[float, float] | None = None) -> Path:
-    """An episode as the recorder writes it: joint states, applied commands and left tactile at 100 Hz,
-    a 30 Hz camera. ``hole_s``: the joint states stop from ``hole_s[0]`` for ``hole_s[1]`` seconds."""
-    w = EpisodeWriter(path, WriterSettings(min_free_disk_bytes=0, foxglove=False, queue_max_messages=100_000))
-    w.start({"episode": {"task": task}})
-    for i in range(int(duration_s * 100) + 1):
-        t_ns = T0_NS + i * 10_000_000
-        t_s = i * 0.01
-        for side in ("left", "right"):
-            q = np.zeros(7)
-            q[0] = q0_of(t_s, episode) if side == "left" else -0.2
-            if not (hole_s and hole_s[0] <= t_s < hole_s[0] + hole_s[1]):
-                w.submit(Item(keys.JOINT_STATE(side=side).key, JointState(
-                    side=side, stamp_ns=t_ns, seq=i, arm_q_rad=q, arm_dq_rad_s=np.zeros(7),
-                    arm_effort_nm=np.zeros(7), hand_q_rad=np.full(10, 0.2), hand_dq_rad_s=np.zeros(10),
-                    hand_effort=np.zeros(10)), None, t_ns))
-            w.submit(Item(keys.APPLIED_ARM(side=side).key, ArmJointCommand(side=side, stamp_ns=t_ns, q_rad=q + 0.1),
-                          None, t_ns))
-            w.submit(Item(keys.APPLIED_HAND(side=side).key, HandJointCommand(
-                side=side, stamp_ns=t_ns, q_active_rad=np.full(6, 0.3), q_full_rad=np.full(10, 0.3)), None, t_ns))
-        force = np.zeros(30, np.uint16)
-        force[0] = 1000 * t_s
-        w.submit(Item(keys.TACTILE(side="left").key, TactileFrame(side="left", stamp_ns=t_ns, seq=i, fsr_counts=force),
-                      None, t_ns))
-    for j in range(int(duration_s * 30) + 1):
-        t_ns = T0_NS + j * 33_333_333
-        w.submit(Item(keys.CAMERA(name="front").key, CameraFrame(
-            camera="front", stamp_ns=t_ns, seq=j, encoding="png", width_px=W, height_px=H, data=jpeg(picture(j))),
-            None, t_ns))
-    w.finish({"episode_result": {"success": json.dumps(success)}})
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +48,8 @@ def test_info_declares_the_robots_features_at_the_fps(dataset: Path) -> None:
                                                                                               "left/joint2"]
     assert f["action"]["shape"] == [26] and "right/joint7" in f["action"]["names"]
     assert f["observation.tactile"]["shape"] == [30] and f["observation.tactile"]["names"][0].startswith("left/")
+    assert f["observation.environment_state"]["names"] == ["toy/x", "toy/y", "toy/z", "toy/qw", "toy/qx", "toy/qy",
+                                                           "toy/qz"]  # the sim's objects, not the ee frames
     cam = f["observation.images.front"]
     assert cam["dtype"] == "video" and cam["shape"] == [H, W, 3] and cam["info"]["video.codec"] == "av1"
     assert {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(f)
@@ -125,6 +68,11 @@ def test_rows_are_the_streams_on_the_grid_and_actions_what_was_applied(dataset: 
     assert np.allclose(state[21:, names.index("left/joint1")], [q0_of(k / 10, 1) for k in range(16)], atol=1e-4)
     assert np.allclose(np.array(rows["action"])[:, 0], state[:, 0] + 0.1, atol=1e-4)
     assert np.allclose(np.array(rows["observation.tactile"])[:21, 0], 100 * np.arange(21), atol=1.0)
+    env = np.array(rows["observation.environment_state"])
+    for k in (0, 5, 13):  # the toy's pose at k / 10 s, interpolated between 50 Hz scene states
+        T = toy_pose(k / 10)
+        assert np.allclose(env[k, :3], T[:3, 3], atol=1e-5)
+        assert np.allclose(env[k, 3:], quat_wxyz_from_matrix(T[:3, :3]), atol=1e-4)
     assert set(rows["task_index"][21:]) == {1}
 
 

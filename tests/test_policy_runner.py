@@ -8,12 +8,17 @@ commanded. A LeRobot checkpoint, trained by lerobot's own trainer, runs through 
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import threading
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pytest
+from recorded import LEROBOT_PYTHON, record, toy_pose
 
 from bunny import keys
 from bunny.bus import CONTROL, Received
@@ -23,9 +28,12 @@ from bunny.messages import (
     ClutchRequest,
     ControlSource,
     HandJointCommand,
+    BodyPose,
     JointState,
     PolicyTarget,
+    SceneState,
     ServiceStats,
+    TactileFrame,
 )
 from bunny.robots.robotfile import load_robot
 from bunny.service import ServiceThread
@@ -37,6 +45,7 @@ from bunny_services.policy_runner.config import PolicyRunnerConfig
 from bunny_services.policy_runner.observation import ObservationMap
 from bunny_services.policy_runner.policy import ActionChunks, Feature, PolicyError
 from bunny_services.policy_runner.service import PolicyRunner
+from bunny_services.tools.episodes.lerobot import export_lerobot
 from bunny_services.tools.testing import wait_for
 
 ROBOT = load_robot("xarm7-ability")
@@ -147,7 +156,7 @@ def test_features_are_matched_to_the_robot_by_name_and_a_mismatch_names_what_the
 class Bench:
     """A bus with joint states at 100 Hz, a control source saying the policy drives, and what comes out."""
 
-    def __init__(self, router, policy: str) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, router, policy: str, **cfg: object) -> None:  # type: ignore[no-untyped-def]
         self.bus = router.client("bench")
         self.targets: dict[str, list[PolicyTarget]] = defaultdict(list)
         self.stats: list[ServiceStats] = []
@@ -157,9 +166,12 @@ class Bench:
         self.bus.subscribe(keys.STATS(service="policy-runner", instance="t"), lambda r: self.stats.append(r.msg))
         self.states = {s: self.bus.publisher(keys.JOINT_STATE(side=s), qos=CONTROL) for s in SIDES}
         self.source = self.bus.publisher(keys.CONTROL_SOURCE)
-        self.name = policy.rsplit(":", 1)[-1].lower()
-        self.cfg = PolicyRunnerConfig(bus=router.client_config(), instance="t", stats_period_s=0.2,
-                                      policy=f"test_policy_runner:{policy}", start=False)
+        self.name = str(cfg.pop("name", policy.rsplit(":", 1)[-1].lower()))
+        self.scene = self.bus.publisher(keys.SIM_SCENE)
+        self.tactile = {s: self.bus.publisher(keys.TACTILE(side=s)) for s in SIDES}
+        self.cfg = PolicyRunnerConfig.model_validate({
+            "bus": router.client_config().model_dump(), "instance": "t", "stats_period_s": 0.2, "start": False,
+            "policy": policy if "/" in policy else f"test_policy_runner:{policy}", **cfg})
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._feed, daemon=True)
 
@@ -173,8 +185,13 @@ class Bench:
             seq += 1
             for s in SIDES:
                 self.states[s].put(joint_state(s, Q_HOME, np.zeros(10), seq))
+                self.tactile[s].put(TactileFrame(side=s, stamp_ns=time.time_ns(), seq=seq,
+                                                 fsr_counts=np.zeros(30, np.uint16)))
             if seq % 10 == 1:
                 self.source.put(ControlSource(stamp_ns=time.time_ns(), source="policy", policy=self.name))
+            if seq % 2 == 0:
+                self.scene.put(SceneState(stamp_ns=time.time_ns(), seq=seq, sim_time_s=seq * 0.01, bodies=[
+                    BodyPose(name="toy", T_world_body=toy_pose(seq * 0.01))]))
 
     def __enter__(self) -> Bench:
         self._thread.start()
@@ -318,3 +335,70 @@ def test_a_policy_drives_through_the_checks_until_the_operator_clutch_takes_over
                 assert robot.q["left"][0] == pytest.approx(0.3, abs=1e-3)
     finally:
         robot.stop()
+
+
+# ----------------------------------------------------------------------------- a LeRobot checkpoint
+@pytest.fixture(scope="module")
+def act_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """ACT trained by lerobot's own trainer (2 steps, a small model) on an exported dataset: a real checkpoint."""
+    if not LEROBOT_PYTHON.exists():
+        pytest.skip(f"no lerobot venv at {LEROBOT_PYTHON} (see .ci/run)")
+    d = tmp_path_factory.mktemp("act")
+    episodes = [record(d / f"{i}.mcap", i, camera=False) for i in range(2)]
+    export_lerobot(episodes, d / "demos", fps=10, images=False)
+    out = d / "train"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "HF_HOME": str(d / "hf"),
+           "WANDB_MODE": "disabled"}
+    proc = subprocess.run([str(LEROBOT_PYTHON.parent / "lerobot-train"), "--dataset.repo_id=bunny/demos",
+                           f"--dataset.root={d / 'demos'}", "--policy.type=act", "--policy.device=cpu",
+                           "--policy.push_to_hub=false", "--policy.dim_model=32", "--policy.n_heads=2",
+                           "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1",
+                           "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.use_vae=false",
+                           "--steps=2", "--batch_size=4", "--num_workers=0", "--save_freq=2", "--wandb.enable=false",
+                           f"--output_dir={out}"], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def test_a_lerobot_checkpoint_loads_in_its_worker_with_the_datasets_names_and_rate(act_run: Path) -> None:
+    from bunny_services.policy_runner.lerobot_client import LeRobotPolicy
+
+    policy = LeRobotPolicy(act_run, python=str(LEROBOT_PYTHON), step_timeout_s=30)
+    try:
+        assert policy.type == "act" and policy.fps == 10.0 and policy.name == "last"
+        assert set(policy.inputs) == {STATE, "observation.environment_state", "observation.tactile"}
+        assert policy.inputs[STATE].names == tuple(STATE_NAMES)
+        assert policy.action.names == tuple(ACTION_NAMES)
+        m = ObservationMap.build(policy, ROBOT)
+        assert m.objects == ["toy"]
+        obs = {STATE: np.zeros(34, np.float32), "observation.environment_state": np.r_[toy_pose(0)[:3, 3], 1, 0, 0, 0],
+               "observation.tactile": np.zeros(30, np.float32)}
+        actions = policy.infer({k: np.asarray(v, np.float32) for k, v in obs.items()})
+        assert actions.shape == (10, 26) and np.all(np.isfinite(actions))  # one chunk, unnormalised
+        with pytest.raises(PolicyError, match="failed this step: KeyError"):
+            policy.infer({"observation.tactile": np.zeros(30, np.float32)})
+        assert policy.infer({k: np.asarray(v, np.float32) for k, v in obs.items()}).shape == (10, 26)  # it stays
+    finally:
+        policy.close()
+
+
+def test_the_runner_drives_with_a_lerobot_checkpoint(router, act_run: Path) -> None:  # type: ignore[no-untyped-def]
+    with Bench(router, str(act_run), name="last", policy_python=str(LEROBOT_PYTHON), inference_timeout_s=5.0,
+               limit_tolerance_rad=10.0) as bench, ServiceThread(PolicyRunner, bench.cfg, start_timeout_s=120):
+        wait_for(lambda: len(bench.targets["left"]) >= 5 and len(bench.targets["right"]) >= 5, timeout_s=60,
+                 what="targets from the checkpoint")
+        wait_for(lambda: "inference_ms_p50" in bench.stats[-1].gauges, timeout_s=5, what="inference timing")
+    t = bench.targets["left"][-1]
+    assert t.arm_q_rad.shape == (7,) and t.hand_q_active_rad.shape == (6,) and np.all(np.isfinite(t.arm_q_rad))
+
+
+def test_a_checkpoint_that_does_not_load_is_a_clear_error(tmp_path: Path) -> None:
+    from bunny_services.policy_runner.lerobot_client import LeRobotPolicy
+
+    if not LEROBOT_PYTHON.exists():
+        pytest.skip(f"no lerobot venv at {LEROBOT_PYTHON} (see .ci/run)")
+    (tmp_path / "config.json").write_text(json.dumps({"type": "act"}))  # weights missing
+    with pytest.raises(PolicyError, match=r"does not load: "):
+        LeRobotPolicy(tmp_path, python=str(LEROBOT_PYTHON))
+    with pytest.raises(PolicyError, match="holds no LeRobot checkpoint"):
+        LeRobotPolicy(tmp_path / "nothing", python=str(LEROBOT_PYTHON))

@@ -15,6 +15,7 @@ Layout (zarr format 2, as ``zarr<3`` and DP's ``ReplayBuffer`` read it)::
     data/action           (N, Da)       float32 per side: applied arm q (7), applied hand q_active (6)
                                         (the project's robot; another robot: its joints, named by its file)
     data/img_<camera>     (N, H, W, 3)  uint8   RGB
+    data/environment_state (N, 7 x K)  float32 the sim's K objects: x, y, z (m), qw, qx, qy, qz (when recorded)
     data/tactile_force    (N, 30 x S)   float32 FSR counts (wire order per side; a robot file's sensors)
     data/tactile_impulse  (N, 30 x S)   float32 F_k - F_(k-1): counts per export step (0 at k = 0)
     data/tactile_points   (N, 30 x S, 5) float32 FSR site (x, y, z) in the world by FK of the
@@ -39,8 +40,10 @@ from typing import Any
 
 import numpy as np
 
+from bunny import features as F
 from bunny import keys
 from bunny.errors import BunnyError
+from bunny.frames import quat_wxyz_from_matrix
 from bunny.messages import SIDES, Side
 from bunny.robots.robotfile import Robot, RobotFileError, load_robot
 from bunny.service import DEFAULT_ROBOT
@@ -79,6 +82,9 @@ class Aligned:
     tactile_points: np.ndarray | None = None
     #: ``{side}/<sensor>`` of every recorded hand's touch sensors, the tactile columns' order
     tactile_sites: list[str] = field(default_factory=list)
+    #: the sim's objects (``bunny.features``: ``<object>/x .. qz``), when the scene was recorded
+    environment: np.ndarray | None = None
+    environment_names: list[str] = field(default_factory=list)
 
 
 def grid(streams: list[Stream], rate_hz: float) -> np.ndarray:
@@ -170,6 +176,8 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
     used = [*states, *(a for s in sides for part in ("arm", "hand") if (a := _action_stream(ep, s, part)))]
     used += [ep.streams[k] for s in sides if tactile and (k := keys.TACTILE(side=s).key) in ep.streams]
     used += [s for s in ep.streams.values() if images and s.schema == "bunny.CameraFrame"]
+    scene = ep.streams.get(keys.SIM_SCENE.key)
+    used += [scene] if scene is not None else []
     check_gaps(ep.path.name, used, t, max_gap_s)
     state_cols, state_names = [], []
     action_cols, action_names = [], []
@@ -212,11 +220,28 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
                         cache[int(i)] = decode_image(stream.messages[int(i)]["data"], image_size)
                     frames.append(cache[int(i)])
                 out.images[name] = np.stack(frames)
+    if scene is not None:
+        out.environment, out.environment_names = _environment(t, scene)
     out.tactile_sites = [f"{s}/{n}" for s in sides if keys.TACTILE(side=s).key in ep.streams
                          for n in robot.spec.hands[s].sensor_names]
     if tactile:
         _tactile(ep, columns, t, out, robot)
     return out
+
+
+def _environment(t: np.ndarray, scene: Stream) -> tuple[np.ndarray, list[str]]:
+    """The sim's objects on the grid: positions interpolated, orientations too (then renormalised, w >= 0)."""
+    objects = sorted({b["name"] for b in scene.messages[0]["bodies"]} - F.ROBOT_BODIES)
+    rows = []
+    for msg in scene.messages:
+        poses = {b["name"]: np.asarray(b["T_world_body"], float) for b in msg["bodies"]}
+        rows.append(np.concatenate([np.r_[poses[o][:3, 3], quat_wxyz_from_matrix(poses[o][:3, :3])]
+                                    for o in objects]) if objects else np.zeros(0))
+    values = interp(t, scene, np.asarray(rows))
+    for k in range(len(objects)):
+        q = values[:, 7 * k + 3:7 * k + 7]
+        values[:, 7 * k + 3:7 * k + 7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return values.astype(np.float32), F.environment_names(objects)
 
 
 def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned,
@@ -303,6 +328,8 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
     for cam in first.images:
         parts = [a.images[cam] for _, a in aligned]
         put(f"img_{cam}", parts, chunks=(1, *parts[0].shape[1:]))
+    if first.environment is not None:
+        put("environment_state", [a.environment for _, a in aligned])  # type: ignore[misc]
     if first.tactile_force is not None:
         put("tactile_force", [a.tactile_force for _, a in aligned])  # type: ignore[misc]
         put("tactile_impulse", [a.tactile_impulse for _, a in aligned])  # type: ignore[misc]
@@ -313,7 +340,7 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
                 for ep, a in aligned]
     root.attrs.update({
         "format": "bunny-dataset/1", "rate_hz": rate_hz, "state_names": first.state_names,
-        "action_names": first.action_names, "episodes": episodes,
+        "action_names": first.action_names, "environment_names": first.environment_names, "episodes": episodes,
         "tactile": {"force_threshold": FORCE_THRESHOLD, "impulse_threshold": IMPULSE_THRESHOLD,
                     "points_columns": ["x_m", "y_m", "z_m", "force_active", "impulse_active"],
                     "sites": first.tactile_sites},

@@ -17,7 +17,8 @@ Layout (``root/``)::
 
 Features, declared from the robot: ``observation.state`` (each recorded side: measured arm q, hand q,
 named ``{side}/<joint>``), ``action`` (what robot-driver applied: arm q, hand q_active), ``observation.tactile``
-(touch sensor counts, named ``{side}/<sensor>``), ``observation.images.<camera>`` (video), and LeRobot's
+(touch sensor counts, named ``{side}/<sensor>``), ``observation.environment_state`` (the sim's objects, when
+the scene was recorded: ``<object>/x, y, z, qw, qx, qy, qz``), ``observation.images.<camera>`` (video), and LeRobot's
 ``timestamp``, ``frame_index``, ``episode_index``, ``index``, ``task_index``.
 """
 
@@ -33,6 +34,8 @@ from typing import Any, cast
 
 import numpy as np
 
+from bunny import features as F
+from bunny.features import image_key
 from bunny.robots.robotfile import Robot
 from bunny_services.tools.episodes.episode_file import EpisodeFile
 from bunny_services.tools.episodes.export import MAX_GAP_S, Aligned, ExportError, ExportReport, aligned_episodes
@@ -52,10 +55,6 @@ INDEX_FEATURES = {
     "index": {"dtype": "int64", "shape": [1], "names": None},
     "task_index": {"dtype": "int64", "shape": [1], "names": None},
 }
-
-
-def image_key(camera: str) -> str:
-    return f"observation.images.{camera}"
 
 
 def stats(x: np.ndarray) -> dict[str, np.ndarray]:
@@ -123,11 +122,14 @@ class _Writer:
     total: int = 0
 
     def declare(self, a: Aligned, robot: Robot) -> None:
-        self.features = {"observation.state": {"dtype": "float32", "shape": [a.state.shape[1]],
+        self.features = {F.STATE: {"dtype": "float32", "shape": [a.state.shape[1]],
                                                "names": a.state_names},
-                         "action": {"dtype": "float32", "shape": [a.action.shape[1]], "names": a.action_names}}
+                         F.ACTION: {"dtype": "float32", "shape": [a.action.shape[1]], "names": a.action_names}}
+        if a.environment is not None:
+            self.features[F.ENVIRONMENT] = {
+                "dtype": "float32", "shape": [a.environment.shape[1]], "names": a.environment_names}
         if a.tactile_force is not None:
-            self.features["observation.tactile"] = {"dtype": "float32", "shape": [a.tactile_force.shape[1]],
+            self.features[F.TACTILE] = {"dtype": "float32", "shape": [a.tactile_force.shape[1]],
                                                     "names": a.tactile_sites}
         for cam, frames in a.images.items():
             h, w = frames.shape[1:3]
@@ -144,13 +146,15 @@ class _Writer:
         self.robot_type = robot.name
 
     def check_same(self, ep: EpisodeFile, a: Aligned) -> None:
-        state, action = self.features["observation.state"], self.features["action"]
-        tactile = self.features.get("observation.tactile", {}).get("names")
-        cams = {k.removeprefix("observation.images.") for k, f in self.features.items() if f["dtype"] == "video"}
+        state, action = self.features[F.STATE], self.features[F.ACTION]
+        tactile = self.features.get(F.TACTILE, {}).get("names")
+        environment = self.features.get(F.ENVIRONMENT, {}).get("names")
+        cams = {k.removeprefix(F.IMAGE_PREFIX) for k, f in self.features.items() if f["dtype"] == "video"}
         if (a.state_names != state["names"] or a.action_names != action["names"] or set(a.images) != cams
-                or (a.tactile_sites if a.tactile_force is not None else None) != tactile):
-            raise ExportError(f"{ep.path.name}: its features (joints, cameras or touch sensors) differ from the "
-                              "first episode's")
+                or (a.tactile_sites if a.tactile_force is not None else None) != tactile
+                or (a.environment_names if a.environment is not None else None) != environment):
+            raise ExportError(f"{ep.path.name}: its features (joints, cameras, touch sensors or the scene's "
+                              "objects) differ from the first episode's")
         for cam, frames in a.images.items():
             shape = self.features[image_key(cam)]["shape"]
             if list(frames.shape[1:]) != shape:
@@ -161,14 +165,16 @@ class _Writer:
         n, index = len(a.stamp_ns), len(self.episodes)
         task = ep.task or DEFAULT_TASK
         task_index = self.tasks.setdefault(task, len(self.tasks))
-        columns = {"observation.state": a.state, "action": a.action,
+        columns = {F.STATE: a.state, F.ACTION: a.action,
                    "timestamp": (np.arange(n) / self.fps).astype(np.float32),
                    "frame_index": np.arange(n, dtype=np.int64),
                    "episode_index": np.full(n, index, np.int64),
                    "index": np.arange(self.total, self.total + n, dtype=np.int64),
                    "task_index": np.full(n, task_index, np.int64)}
         if a.tactile_force is not None:
-            columns["observation.tactile"] = a.tactile_force
+            columns[F.TACTILE] = a.tactile_force
+        if a.environment is not None:
+            columns[F.ENVIRONMENT] = a.environment
         row: dict[str, Any] = {
             "episode_index": index, "tasks": [task], "length": n,
             "data/chunk_index": 0, "data/file_index": 0,
