@@ -25,10 +25,10 @@ from bunny.bus import CONTROL, Received
 from bunny.features import ACTION, STATE
 from bunny.messages import (
     ArmJointCommand,
+    BodyPose,
     ClutchRequest,
     ControlSource,
     HandJointCommand,
-    BodyPose,
     JointState,
     PolicyTarget,
     SceneState,
