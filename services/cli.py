@@ -28,6 +28,8 @@ TOOLS = {
     "estop": ("bunny_services.tools.estop:estop_cli",
               "emergency stop: published (every robot-driver obeys) and confirmed"),
     "release": ("bunny_services.tools.estop:release_cli", "release an emergency stop (robot-driver soft-starts)"),
+    "control": ("bunny_services.tools.control",
+                "who drives: teleop or a policy (arm-control's source), and the clutch that takes over"),
     "bench": ("bunny_services.tools.bench", "benchmarks: 'bunny bench codec' and 'bunny bench bus'"),
     "schemas": ("bunny_services.tools.schemas",
                 "regenerate schemas/ and the secure router's access control from the topic table, or --check"),
@@ -38,7 +40,7 @@ TOOLS = {
     "recover": ("bunny_services.tools.episodes.cli:recover_cli",
                 "rewrite a valid MCAP from a file cut short (kill -9)"),
     "export": ("bunny_services.tools.episodes.cli:export_cli",
-               "episodes -> a training dataset (zarr, 10 Hz by default)"),
+               "episodes -> a training dataset (zarr or LeRobot, 10 Hz by default)"),
     "report": ("bunny_services.tools.episodes.cli:report_cli",
                "per-episode and per-task teleoperation metrics (Table 3)"),
 }

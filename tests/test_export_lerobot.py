@@ -106,6 +106,7 @@ def seen(dataset: Path, tmp_path_factory: pytest.TempPathFactory,
     return json.loads((out / "seen.json").read_text()), dict(np.load(out / "images.npz"))
 
 
+@pytest.mark.timeout(600)  # lerobot (torch) imports in ~10 s, slower on a loaded machine
 def test_lerobot_loads_it_with_its_features_and_tasks(seen: tuple[dict, dict]) -> None:  # type: ignore[type-arg]
     s, _ = seen
     assert s["fps"] == 10 and s["num_episodes"] == 2 and s["num_frames"] == 37

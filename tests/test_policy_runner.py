@@ -45,6 +45,7 @@ from bunny_services.policy_runner.config import PolicyRunnerConfig
 from bunny_services.policy_runner.observation import ObservationMap
 from bunny_services.policy_runner.policy import ActionChunks, Feature, PolicyError
 from bunny_services.policy_runner.service import PolicyRunner
+from bunny_services.tools.control import cli as control_cli
 from bunny_services.tools.episodes.lerobot import export_lerobot
 from bunny_services.tools.testing import wait_for
 
@@ -166,12 +167,13 @@ class Bench:
         self.bus.subscribe(keys.STATS(service="policy-runner", instance="t"), lambda r: self.stats.append(r.msg))
         self.states = {s: self.bus.publisher(keys.JOINT_STATE(side=s), qos=CONTROL) for s in SIDES}
         self.source = self.bus.publisher(keys.CONTROL_SOURCE)
-        self.name = str(cfg.pop("name", policy.rsplit(":", 1)[-1].lower()))
+        self.name = str(cfg.get("name") or policy.rsplit(":", 1)[-1].lower())
         self.scene = self.bus.publisher(keys.SIM_SCENE)
         self.tactile = {s: self.bus.publisher(keys.TACTILE(side=s)) for s in SIDES}
         self.cfg = PolicyRunnerConfig.model_validate({
             "bus": router.client_config().model_dump(), "instance": "t", "stats_period_s": 0.2, "start": False,
             "policy": policy if "/" in policy else f"test_policy_runner:{policy}", **cfg})
+        self.drive = True  # the control source it publishes: the policy drives, or the operator took over
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._feed, daemon=True)
 
@@ -188,7 +190,9 @@ class Bench:
                 self.tactile[s].put(TactileFrame(side=s, stamp_ns=time.time_ns(), seq=seq,
                                                  fsr_counts=np.zeros(30, np.uint16)))
             if seq % 10 == 1:
-                self.source.put(ControlSource(stamp_ns=time.time_ns(), source="policy", policy=self.name))
+                self.source.put(ControlSource(stamp_ns=time.time_ns(), source="policy" if self.drive else "teleop",
+                                              policy=self.name if self.drive else "",
+                                              reason="request" if self.drive else "operator clutch"))
             if seq % 2 == 0:
                 self.scene.put(SceneState(stamp_ns=time.time_ns(), seq=seq, sim_time_s=seq * 0.01, bodies=[
                     BodyPose(name="toy", T_world_body=toy_pose(seq * 0.01))]))
@@ -237,6 +241,26 @@ def test_a_policy_that_does_not_fit_or_load_leaves_the_runner_up_degraded_and_si
         assert bench.stats[-1].gauges["loaded"] == 0.0 and bench.counters()["policy/load_failed"] == 1
     assert not bench.targets["left"]
     assert any(why in r.getMessage() for r in caplog.records)
+
+
+def test_each_rollout_is_recorded_as_an_episode_tagged_with_the_policy_and_how_it_ended(router,  # type: ignore[no-untyped-def]
+                                                                                       tmp_path: Path) -> None:
+    from bunny_services.recorder.config import RecorderConfig
+    from bunny_services.recorder.service import Recorder
+    from bunny_services.tools.episodes.episode_file import read_episode
+
+    rec_cfg = RecorderConfig(bus=router.client_config(), instance="r", output_dir=str(tmp_path), min_free_disk_mb=1)
+    with ServiceThread(Recorder, rec_cfg), Bench(router, "Reach", record_task="pick-place") as bench, \
+            ServiceThread(PolicyRunner, bench.cfg):
+        wait_for(lambda: len(bench.targets["left"]) >= 20, timeout_s=10, what="a rollout")
+        bench.drive = False  # the operator takes over
+        wait_for(lambda: bench.counters().get("rollouts/taken_over") == 1, timeout_s=5, what="the takeover")
+        wait_for(lambda: len(list(tmp_path.glob("*.mcap"))) == 1 and read_episode(
+            next(tmp_path.glob("*.mcap"))).result, timeout_s=10, what="the finished episode")
+    ep = read_episode(next(tmp_path.glob("*.mcap")))
+    assert ep.task == "pick-place" and ep.info["operator"] == "policy:reach" and ep.info["notes"] == "policy rollout"
+    assert "policy rollout; ended: operator clutch" in ep.result["notes"]
+    assert len(ep.streams[keys.POLICY_TARGET(side="left").key].messages) >= 20  # what the policy asked, recorded
 
 
 def test_an_unknown_module_or_a_non_policy_is_a_clear_error(router) -> None:  # type: ignore[no-untyped-def]
@@ -295,7 +319,7 @@ class PerfectRobot:
         self._thread.join()
 
 
-def test_a_policy_drives_through_the_checks_until_the_operator_clutch_takes_over(router) -> None:  # type: ignore[no-untyped-def]
+def test_a_policy_drives_through_the_checks_until_the_operator_clutch_takes_over(router, capsys) -> None:  # type: ignore[no-untyped-def]
     robot = PerfectRobot(router)
     common = {"bus": router.client_config().model_dump(), "stats_period_s": 0.2}
     arm_cfg = ArmControlConfig.model_validate({**common, "solver": {"codegen": False}})
@@ -333,6 +357,13 @@ def test_a_policy_drives_through_the_checks_until_the_operator_clutch_takes_over
             with robot.lock:
                 assert all(c.source_seq == -1 for c in robot.arm_cmds["left"][-5:])  # arm-control's holds
                 assert robot.q["left"][0] == pytest.approx(0.3, abs=1e-3)
+            # the operator hands back to the policy from the command line: it drives again, a new rollout
+            connect = ["--connect", router.endpoint]
+            assert control_cli([*connect, "status"]) == 0
+            assert "teleop (last change: operator clutch" in capsys.readouterr().out
+            assert control_cli([*connect, "policy", "reach"]) == 0
+            wait_for(lambda: runner_stats[-1].counters.get("rollouts/started") == 2 and
+                     runner_stats[-1].counters["targets/published"] > published, timeout_s=10, what="a second rollout")
     finally:
         robot.stop()
 
@@ -360,12 +391,13 @@ def act_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.timeout(600)  # the first to use the trained checkpoint: lerobot's trainer starts in ~20 s
 def test_a_lerobot_checkpoint_loads_in_its_worker_with_the_datasets_names_and_rate(act_run: Path) -> None:
     from bunny_services.policy_runner.lerobot_client import LeRobotPolicy
 
     policy = LeRobotPolicy(act_run, python=str(LEROBOT_PYTHON), step_timeout_s=30)
     try:
-        assert policy.type == "act" and policy.fps == 10.0 and policy.name == "last"
+        assert policy.type == "act" and policy.fps == 10.0 and policy.name == "train@last"
         assert set(policy.inputs) == {STATE, "observation.environment_state", "observation.tactile"}
         assert policy.inputs[STATE].names == tuple(STATE_NAMES)
         assert policy.action.names == tuple(ACTION_NAMES)
@@ -382,8 +414,9 @@ def test_a_lerobot_checkpoint_loads_in_its_worker_with_the_datasets_names_and_ra
         policy.close()
 
 
+@pytest.mark.timeout(600)
 def test_the_runner_drives_with_a_lerobot_checkpoint(router, act_run: Path) -> None:  # type: ignore[no-untyped-def]
-    with Bench(router, str(act_run), name="last", policy_python=str(LEROBOT_PYTHON), inference_timeout_s=5.0,
+    with Bench(router, str(act_run), name="bench-act", policy_python=str(LEROBOT_PYTHON), inference_timeout_s=5.0,
                limit_tolerance_rad=10.0) as bench, ServiceThread(PolicyRunner, bench.cfg, start_timeout_s=120):
         wait_for(lambda: len(bench.targets["left"]) >= 5 and len(bench.targets["right"]) >= 5, timeout_s=60,
                  what="targets from the checkpoint")

@@ -12,6 +12,8 @@ from bunny.service import ServiceConfig
 class PolicyRunnerConfig(ServiceConfig):
     policy: str = Field(default="", description="a LeRobot checkpoint directory (a training run's output, a "
                         "checkpoint, or its pretrained_model/), or module:attribute of a Python policy")
+    name: str = Field(default="", description="the name it drives under (arm-control's control source); '': "
+                      "the policy's own (a LeRobot checkpoint's: its training run's folder)")
     policy_python: str | None = Field(default=None, description="the Python that runs a LeRobot checkpoint "
                                       "(one with lerobot and torch; None: this one)")
     device: str = Field(default="cpu", description="torch device of a LeRobot policy")

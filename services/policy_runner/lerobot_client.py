@@ -37,6 +37,15 @@ def checkpoint_dir(path: Path) -> Path:
                       "checkpoints/last/pretrained_model/)")
 
 
+def _name(path: Path) -> str:
+    """``run/checkpoints/last/pretrained_model`` -> ``run@last``; ``x/pretrained_model`` -> ``x``; else the folder's."""
+    if path.name == "pretrained_model":
+        if path.parent.parent.name == "checkpoints":
+            return f"{path.parent.parent.parent.name}@{path.parent.name}"
+        return path.parent.name
+    return path.name
+
+
 def _frame(arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)  # type: ignore[arg-type]
@@ -53,7 +62,7 @@ class LeRobotPolicy:
                  load_timeout_s: float = 180.0, step_timeout_s: float = 1.0) -> None:
         self.path = checkpoint_dir(path)
         self.step_timeout_s = step_timeout_s
-        self.name = self.path.parent.name if self.path.name == "pretrained_model" else self.path.name
+        self.name = _name(self.path)
         self._proc = subprocess.Popen([python or sys.executable, str(WORKER), str(self.path), device],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         self._answers: queue.Queue[dict[str, np.ndarray] | None] = queue.Queue()

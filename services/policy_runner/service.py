@@ -93,6 +93,8 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
             if (close := getattr(policy, "close", None)) is not None:
                 close()
             raise
+        if cfg.name:
+            policy.name = cfg.name
         arm, hand = self.robot.arm, self.robot.hands
         self.limits = {s: ((arm[s].lower_rad, arm[s].upper_rad), (hand[s].lower_rad, hand[s].upper_rad))
                        for s in self.map.action_index}

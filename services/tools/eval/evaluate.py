@@ -49,6 +49,7 @@ from bunny.messages import (
     SceneState,
     ServiceStats,
     Side,
+    SourceRequest,
 )
 from bunny.robots.clearance import ArmHandQ, Clearance
 from bunny.robots.robotfile import load_robot
@@ -70,11 +71,14 @@ from .suite import SUCCESS_HOLD_S, TASKS, Grasp, Task
 #: and all ten hand joints optimised independently (the four-bar coupling ignored).
 SYSTEMS: dict[str, dict[str, tuple[str, ...]]] = {
     "ours": {"arm-control": (), "hand-retarget": ()},
+    # a learned policy (``--policy``) through policy-runner, on ours' arm-control and hand-retarget
+    "policy": {"arm-control": (), "hand-retarget": ()},
     "baseline": {"arm-control": ("solver.kind=dls", "terms.collision=false", "terms.environment=false",
                                  "terms.singularity=false", "safety.plan_speed_fraction=1"),
                  "hand-retarget": ("variant=free",)},
 }
 SERVICES = tuple(n for n in PIPELINE if n != "haptics-driver")  # the task suite has no gloves
+POLICY_NAME = "eval-policy"  # the name policy-runner drives under in the suite
 ENGAGE_WAIT_S = 2.2  # arm-control engages after the hands held still 1 s
 RECORDER_TIMEOUT_S = 60.0  # episode start/stop requests
 
@@ -144,7 +148,10 @@ class EvalError(BunnyError, RuntimeError):
 class Pipeline:
     """The services of one system as processes, the operator behind a simulated Vision Pro."""
 
-    def __init__(self, system: str, out_dir: Path, *, codegen: bool, robot: str | None = None) -> None:
+    def __init__(self, system: str, out_dir: Path, *, codegen: bool, robot: str | None = None,
+                 policy: str | None = None, policy_python: str | None = None) -> None:
+        if system == "policy" and not policy:
+            raise EvalError("the policy system needs --policy (a LeRobot checkpoint directory or module:attribute)")
         self.system = system
         self.robot = robot
         self.grasp = Grasp.of(load_robot(robot or DEFAULT_ROBOT))  # the scripted operator's, for this hand
@@ -161,8 +168,13 @@ class Pipeline:
             "recorder": [f"output_dir={out_dir}"],
             "pose-bridge": [f"port={sim_cfg.port}"],
         }
-        quiet = {name: ["log_level=warning", *sets.get(name, [])] for name in SERVICES}  # warnings and errors only
-        self.supervisor = Supervisor(stack(self.endpoint, SERVICES, router=True, sets=quiet, robot=robot),
+        self.services = SERVICES
+        if system == "policy":
+            self.services = (*SERVICES, "policy-runner")
+            sets["policy-runner"] = [f"policy={policy}", "start=false", f"name={POLICY_NAME}",
+                                     *([f"policy_python={policy_python}"] if policy_python else [])]
+        quiet = {name: ["log_level=warning", *sets.get(name, [])] for name in self.services}  # warnings and errors
+        self.supervisor = Supervisor(stack(self.endpoint, self.services, router=True, sets=quiet, robot=robot),
                                      RestartPolicy(initial_s=0.5, max_s=2.0))
         self.trace = _Trace()
         self._world: World | None = None
@@ -187,7 +199,7 @@ class Pipeline:
             for side in SIDES:
                 self.bus.subscribe(keys.JOINT_STATE(side=side), self.trace.on_state)
             deadline = time.monotonic() + 300  # a first run compiles arm-control's solvers
-            wanted = set(SERVICES) - {"router"}
+            wanted = set(self.services) - {"router"}
             while not wanted <= alive or not wanted <= self.trace.services() or self.world() is None:
                 if time.monotonic() > deadline:
                     missing = (wanted - alive) | (wanted - self.trace.services())
@@ -242,7 +254,10 @@ class Pipeline:
         counts0 = self.trace.safety_counts()
         self.trace.reset()
         t0 = time.monotonic()
-        op.play(task.steps(self.grasp))
+        if self.system == "policy":  # the policy drives from here, the operator's hands at rest
+            self._request(keys.SOURCE_RPC, SourceRequest(source="policy", policy=POLICY_NAME))
+        else:
+            op.play(task.steps(self.grasp))
         since: float | None = None
         success_t: float | None = None
         while time.monotonic() - t0 < task.time_limit_s:
@@ -258,6 +273,10 @@ class Pipeline:
                 success_t = since - t0
             if op.finished.is_set() and (since is None or now - since >= SUCCESS_HOLD_S):
                 break
+            if self.system == "policy" and success_t is not None and not task.at_end:
+                break
+        if self.system == "policy":
+            self._request(keys.SOURCE_RPC, SourceRequest(source="teleop"))
         # judged at the end: it must still hold when the operator is done
         success = success_t is not None and (not task.at_end or since is not None)
         if not success:
@@ -293,12 +312,14 @@ def min_clearance_m(q: dict[Side, list[ArmHandQ]], every: int = 4, robot: str | 
 
 # ---------------------------------------------------------------------------- the suite
 def run(tasks: list[str], trials: int, seed: int, systems: list[str], out_dir: Path, *,
-        codegen: bool = True, quiet: bool = False, robot: str | None = None) -> list[TrialResult]:
+        codegen: bool = True, quiet: bool = False, robot: str | None = None, policy: str | None = None,
+        policy_python: str | None = None) -> list[TrialResult]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     results: list[TrialResult] = []
     for system in systems:
         say(f"[{system}] starting the pipeline ...")
-        with Pipeline(system, out_dir / system, codegen=codegen, robot=robot) as pipe:
+        with Pipeline(system, out_dir / system, codegen=codegen, robot=robot, policy=policy,
+                      policy_python=policy_python) as pipe:
             for name in tasks:
                 for k in range(trials):
                     r = pipe.trial(TASKS[name], seed + k)
@@ -352,7 +373,11 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     ap.add_argument("--trials", type=int, default=10, help="trials per task (seeds seed .. seed+trials-1)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
+    ap.add_argument("--systems", nargs="+", default=["ours", "baseline"], choices=list(SYSTEMS),
+                    help="ours, the baseline, and/or a learned policy (policy: needs --policy)")
+    ap.add_argument("--policy", metavar="DIR_OR_ENTRY", help="the policy system's policy: a LeRobot checkpoint "
+                    "directory (a training run's output) or module:attribute")
+    ap.add_argument("--policy-python", metavar="PYTHON", help="the Python with lerobot that runs a checkpoint")
     ap.add_argument("--out", type=Path, default=None, help="keep the recorded episodes here (default: a temp dir)")
     ap.add_argument("--no-codegen", action="store_true", help="arm-control without compiled solvers (no C build)")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -362,7 +387,8 @@ def cli(argv: list[str] | None = None) -> int:
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="bunny-eval-"))
     try:
         results = run(args.tasks, args.trials, args.seed, args.systems, out_dir, codegen=not args.no_codegen,
-                      quiet=args.json, robot=robot_arg(args.robot))
+                      quiet=args.json, robot=robot_arg(args.robot), policy=args.policy,
+                      policy_python=args.policy_python)
     finally:
         if args.out is None:
             shutil.rmtree(out_dir, ignore_errors=True)
