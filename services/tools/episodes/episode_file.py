@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,18 +57,24 @@ def _capture_ns(msg: dict[str, Any], log_ns: int) -> int:
     return log_ns
 
 
-def read_episode(path: Path, keys: set[str] | None = None) -> EpisodeFile:
-    """Metadata and JSON streams of an episode (``keys``: only these bus keys)."""
+def read_episode(path: Path, keys: set[str] | Callable[[str], bool] | None = None) -> EpisodeFile:
+    """Metadata and JSON streams of an episode (``keys``: only these bus keys, or those it accepts)."""
+    wanted = keys if callable(keys) or keys is None else keys.__contains__
     path = Path(path)
     with open(path, "rb") as f:
         reader = make_reader(f)
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         raw: dict[str, tuple[str, list[int], list[int], list[dict[str, Any]]]] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
+        summary = reader.get_summary()
+        # only the wanted JSON channels' messages are yielded (a file cut short has no summary: all are)
+        topics = None if summary is None else [
+            c.topic for c in summary.channels.values() if c.message_encoding == "json"
+            and (wanted is None or wanted(c.metadata.get("key", c.topic.lstrip("/"))))]
+        for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
             if channel.message_encoding != "json":
                 continue
             key = channel.metadata.get("key", channel.topic.lstrip("/"))
-            if keys is not None and key not in keys:
+            if wanted is not None and not wanted(key):
                 continue
             entry = raw.setdefault(key, (schema.name if schema else "", [], [], []))
             msg = json.loads(message.data)

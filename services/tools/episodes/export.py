@@ -282,11 +282,22 @@ class ExportReport:
     skipped: list[dict[str, str]] = field(default_factory=list)
 
 
+_EXPORTED = tuple(t.pattern.split("/") for t in (
+    keys.JOINT_STATE, keys.APPLIED_ARM, keys.APPLIED_HAND, keys.ARM_COMMAND, keys.HAND_COMMAND, keys.TACTILE,
+    keys.CAMERA, keys.SIM_SCENE))
+
+
+def exported_key(key: str) -> bool:
+    """A stream the export reads (the others, the operator's hand frames above all, are not even decoded)."""
+    chunks = key.split("/")
+    return any(len(chunks) == len(p) and all(w in ("*", c) for c, w in zip(chunks, p, strict=True)) for p in _EXPORTED)
+
+
 def aligned_episodes(paths: list[Path], skipped: list[dict[str, str]], *, only_success: bool = False,
                      **align_kw: Any) -> Iterator[tuple[EpisodeFile, Aligned]]:
     """Each episode aligned, one at a time; one with a gap is logged, appended to ``skipped`` and left out."""
     for path in paths:
-        ep = read_episode(path)
+        ep = read_episode(path, keys=exported_key)
         if only_success and ep.success is not True:
             log.info("skipping %s (success=%s)", path, ep.success)
             continue
