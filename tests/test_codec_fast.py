@@ -50,6 +50,7 @@ from bunny.messages import (
     HapticCommand,
     JointState,
     Message,
+    PolicyTarget,
     TactileFrame,
 )
 
@@ -117,7 +118,8 @@ def joint_state() -> JointState:
 
 
 def test_the_hot_messages_have_plans() -> None:
-    with_arrays = {HandTrackingFrame, JointState, ArmJointCommand, TactileFrame, HandJointCommand, HapticCommand}
+    with_arrays = {HandTrackingFrame, JointState, ArmJointCommand, TactileFrame, HandJointCommand, HapticCommand,
+                   PolicyTarget}
     assert set(FAST_DECODED) == with_arrays  # (the others have no arrays, or arrays in lists)
     assert all(codec_fast.encoder(cls) is not None for cls in (*with_arrays, CameraFrame))
 

@@ -435,3 +435,24 @@ def test_a_checkpoint_that_does_not_load_is_a_clear_error(tmp_path: Path) -> Non
         LeRobotPolicy(tmp_path, python=str(LEROBOT_PYTHON))
     with pytest.raises(PolicyError, match="holds no LeRobot checkpoint"):
         LeRobotPolicy(tmp_path / "nothing", python=str(LEROBOT_PYTHON))
+
+
+# ----------------------------------------------------------------------------- the task suite
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_bunny_eval_runs_a_policy_through_the_pipeline_on_a_seed_and_judges_it(tmp_path: Path) -> None:
+    """``bunny eval --systems policy``: policy-runner drives (every service a process), the suite's checks judge."""
+    import sys
+
+    from bunny_services.tools.episodes.episode_file import read_episode
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "eval", "--tasks", "lift-box", "--trials", "1",
+                          "--seed", "3", "--systems", "policy", "--policy", "test_policy_runner:Reach", "--no-codegen",
+                          "--json", "--out", str(tmp_path)], capture_output=True, text=True, timeout=280, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (trial,) = json.loads(out.stdout)["trials"]
+    assert trial["system"] == "policy" and trial["seed"] == 3 and not trial["success"]  # Reach lifts nothing
+    ep = read_episode(Path(trial["recording"]), keys={keys.POLICY_TARGET(side="left").key, keys.CONTROL_SOURCE.key})
+    assert len(ep.streams[keys.POLICY_TARGET(side="left").key].messages) > 20  # it drove
+    assert {m["source"] for m in ep.streams[keys.CONTROL_SOURCE.key].messages} >= {"policy"}

@@ -67,7 +67,7 @@ def test_servoj_streams_towards_the_target_never_faster_than_the_speed_cap(ur) -
     assert 0.0 < (q - HOME_RAD)[0] <= 1.0 * elapsed_s + 0.002  # the test's 1 rad/s cap (+ one 2 ms step)
     assert arm.servo_commands > n0
     assert _until(lambda: np.allclose(fake.snapshot()["q_rad"], HOME_RAD + 0.3, atol=1e-3))
-    np.testing.assert_allclose(arm.read()[0], HOME_RAD + 0.3, atol=1e-3)
+    assert _until(lambda: np.allclose(arm.read()[0], HOME_RAD + 0.3, atol=1e-3))  # RTDE's 500 Hz reports follow
 
 
 def test_targets_are_clipped_to_the_joint_range_and_nan_never_reaches_the_controller(ur) -> None:  # type: ignore[no-untyped-def]

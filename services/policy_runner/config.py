@@ -19,6 +19,8 @@ class PolicyRunnerConfig(ServiceConfig):
     device: str = Field(default="cpu", description="torch device of a LeRobot policy")
     fps: float | None = Field(default=None, gt=0, le=200, description="inference rate [Hz] (None: the "
                               "policy's, i.e. its training dataset's)")
+    publish_hz: float = Field(default=50.0, gt=0, le=500, description="each step's targets are sent again at "
+                              "this rate until the next (arm-control credits a command with one frame's motion) [Hz]")
     chunking: Literal["ensemble", "receding"] = Field(default="ensemble", description="ensemble: ask every "
                                                       "step, ACT's temporal ensemble; receding: run "
                                                       "n_action_steps of a chunk, then ask again")

@@ -29,6 +29,7 @@ from bunny.messages import (
     JointState,
     PolicyTarget,
     SceneState,
+    Side,
     SourceRequest,
     TactileFrame,
 )
@@ -61,6 +62,7 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
         self._granted = False
         self._seq = 0
         self._step = 0
+        self._last: tuple[int, dict[Side, tuple[np.ndarray, np.ndarray]]] | None = None
         self.chunks = ActionChunks(cfg.chunking, cfg.ensemble_m, cfg.n_action_steps)
         try:
             self._load()
@@ -127,10 +129,15 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
             return
         from bunny.loop import RateLoop
 
-        loop = RateLoop(self.fps)
+        # Each step's targets are sent again at publish_hz until the next step: arm-control and hand-retarget
+        # credit each command with at most a frame's worth of motion (dt_max_s), so a 10 Hz target sent once
+        # would move the robot at a third of the speed the policy was trained on.
+        every = max(1, round(max(self.config.publish_hz, self.fps) / self.fps))
+        loop = RateLoop(self.fps * every)
         self.loops["policy"] = loop
-        asked_s = -1e9
+        asked_s, tick = -1e9, 0
         while loop.wait(stop):
+            tick += 1
             got = self.source.get()
             src = got.msg if got is not None else None
             driving = src is not None and src.source == "policy" and src.policy == self.policy.name
@@ -141,8 +148,10 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
                 self._begin()
             elif self.driving and not driving:
                 self._end(src)
-            if driving:
+            if driving and (tick - 1) % every == 0:
                 self._tick()
+            elif driving:
+                self._send_again()
 
     def _ask_to_drive(self) -> None:
         try:
@@ -161,6 +170,7 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
         self.policy.reset()  # type: ignore[union-attr]
         self.chunks.reset()
         self._step = 0
+        self._last = None
         self.log.info("driving: policy %s", self.policy.name)  # type: ignore[union-attr]
         self._episode("start", notes="policy rollout")
 
@@ -233,16 +243,28 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
                     self._hold("rejected/out_of_limits", f"{side} {part} joint {worst} at {q[worst]:.3f} rad is "
                                f"outside [{lo[worst]:.3f}, {hi[worst]:.3f}] by more than {tol} rad")
                     return
+        self._last = (obs_stamp_ns, {s: (np.clip(arm, *self.limits[s][0]), np.clip(hand, *self.limits[s][1]))
+                                     for s, (arm, hand) in targets.items()})
+        self._send()
+
+    def _send(self) -> None:
+        if self._last is None:
+            return
+        obs_stamp_ns, targets = self._last
         now_ns = time.time_ns()
         for side, (arm, hand) in targets.items():
-            lo_hi = self.limits[side]
-            self.pubs[side].put(PolicyTarget(
-                side=side, stamp_ns=now_ns, seq=self._seq, obs_stamp_ns=obs_stamp_ns,
-                arm_q_rad=np.clip(arm, *lo_hi[0]), hand_q_active_rad=np.clip(hand, *lo_hi[1])))
+            self.pubs[side].put(PolicyTarget(side=side, stamp_ns=now_ns, seq=self._seq, obs_stamp_ns=obs_stamp_ns,
+                                             arm_q_rad=arm, hand_q_active_rad=hand))
         self._seq += 1
         self.counters.inc("targets/published")
 
+    def _send_again(self) -> None:
+        """This step's targets once more, while they are fresh (arm-control drops them past its max age)."""
+        if self._last is not None and (time.time_ns() - self._last[0]) * 1e-9 <= 2 * self.config.max_obs_age_s:
+            self._send()
+
     def _hold(self, counter: str, why: str) -> None:
+        self._last = None  # a held step sends nothing, nor again
         self.counters.inc(counter)
         self._warn(counter, f"holding: {why}")
 
