@@ -73,3 +73,15 @@ def test_every_error_class_derives_from_bunny_error() -> None:
     assert {"BunnyError", "InternalError", "BusError", "DecodeError"} <= set(where)
     for name, path in where.items():
         assert rooted(name), f"{path}: {name} does not derive from BunnyError"
+
+
+def test_every_package_folder_is_in_the_distribution() -> None:
+    """A folder of modules missing from pyproject's package list installs nowhere but an editable checkout."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(("bunny" if p.parts[0] == "shared" else "bunny_services", *p.parts[1:]))
+             for top in ("shared", "services") for p in
+             (d.relative_to(ROOT) for d in (ROOT / top, *(ROOT / top).rglob("*")) if d.is_dir() and any(d.glob("*.py")))
+             if "__pycache__" not in p.parts}
+    assert found == listed, f"missing: {sorted(found - listed)}; listed but absent: {sorted(listed - found)}"
