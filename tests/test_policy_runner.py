@@ -420,7 +420,8 @@ def test_the_runner_drives_with_a_lerobot_checkpoint(router, act_run: Path) -> N
                limit_tolerance_rad=10.0) as bench, ServiceThread(PolicyRunner, bench.cfg, start_timeout_s=120):
         wait_for(lambda: len(bench.targets["left"]) >= 5 and len(bench.targets["right"]) >= 5, timeout_s=60,
                  what="targets from the checkpoint")
-        wait_for(lambda: "inference_ms_p50" in bench.stats[-1].gauges, timeout_s=5, what="inference timing")
+        wait_for(lambda: bool(bench.stats) and "inference_ms_p50" in bench.stats[-1].gauges, timeout_s=5,
+                 what="inference timing")
     t = bench.targets["left"][-1]
     assert t.arm_q_rad.shape == (7,) and t.hand_q_active_rad.shape == (6,) and np.all(np.isfinite(t.arm_q_rad))
 

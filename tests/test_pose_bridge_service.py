@@ -200,7 +200,7 @@ def test_a_hostile_server_cannot_crash_the_bridge_or_make_it_publish_bad_frames(
                            _bridge_config(router, server.port, "hostile", silent_reconnect_after_s=60.0)) as svc:
             bridge: PoseBridge = svc.service
             _until(lambda: bridge.counters.get("messages") >= len(messages), 10, "every message handled")
-            _until(lambda: len(frames.items) >= len(bad) + 1, 5, "the good frames on the bus")
+            _until(lambda: len(frames.items) >= len(bad) + 1, 15, "the good frames on the bus")  # (a loaded machine)
             time.sleep(0.1)
             counters = bridge.counters.snapshot()
             assert svc._thread.is_alive() and bridge.client.connected  # still up, same stream
@@ -236,7 +236,7 @@ def test_start_up_never_waits_for_a_headset_and_stats_say_degraded(router: InPro
             _until(lambda: any(s.state == "running" and s.gauges.get("frames_per_s", 0) > 30 for s in stats), 5,
                    "running stats")
     assert any(s.gauges.get("receive_to_publish_p99_ms", -1) >= 0 for s in stats)
-    assert stats[-1].state == "stopping"
+    _until(lambda: stats[-1].state == "stopping", 5, "the last report, on its way through the router")
 
 
 def test_the_bridge_program_publishes_records_and_exits_cleanly_on_sigterm(

@@ -147,6 +147,9 @@ def test_every_service_publishes_stats_periodically_with_its_loops(router: InPro
         while len(got) < 3 and time.monotonic() < deadline:
             time.sleep(0.01)
     assert len(got) >= 3
+    deadline = time.monotonic() + 5  # the last report is on its way through the router when the thread ends
+    while got[-1].state != "stopping" and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert got[0].state == "running" and got[-1].state == "stopping"  # a last report on the way out
     assert got[-1].uptime_s >= got[0].uptime_s
 
