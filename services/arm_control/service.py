@@ -186,11 +186,7 @@ class ArmControl(Service[ArmControlConfig]):
             if "clipped" in step.notes:
                 self.counters.inc(per_side(s, Count.POLICY_CLIPPED))
             fresh = True
-            self._last_step[s] = step
-            self.q_cmd[s] = step.q_rad
-            self._last_cmd_s[s] = now
-            self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=target.seq,
-                                             q_rad=step.q_rad))
+            self._command(s, step, now, target.seq)
         self._sync_states()
         if fresh:
             self._last_target_s = now
@@ -254,11 +250,14 @@ class ArmControl(Service[ArmControlConfig]):
                 if out.startup[s] and step.pos_err_m < sf.reached_pos_m and step.rot_err_rad < sf.reached_rot_rad:
                     with self._lock:
                         self.teleop.mark_reached(s)
-            self._last_step[s] = step
-            self.q_cmd[s] = step.q_rad
-            self._last_cmd_s[s] = now
-            self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=frame.seq,
-                                             q_rad=step.q_rad))
+            self._command(s, step, now, frame.seq)
+
+    def _command(self, s: Side, step: ArmStep, now: float, source_seq: int) -> None:
+        """Publish a step as this side's command; it is the command the next step starts from."""
+        self._last_step[s] = step
+        self.q_cmd[s] = step.q_rad
+        self._last_cmd_s[s] = now
+        self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=source_seq, q_rad=step.q_rad))
 
     def gauges(self) -> dict[str, float]:
         g: dict[str, float] = {Gauge.ENGAGED.value: float(self.teleop.state == "engaged"),

@@ -77,13 +77,7 @@ class HandChannel:
         q = np.asarray(q_active_target, dtype=float)
         if q.shape != self._q_cmd.shape or not np.all(np.isfinite(q)):
             return self._hold("non_finite")
-        f = self.spec.filter
-        dt_s = f.max_dt_s if self._last_stamp_ns is None else (stamp_ns - self._last_stamp_ns) * 1e-9
-        self._last_stamp_ns = stamp_ns
-        self._q_cmd = np.clip(limit_step(self._q_cmd, q, dt_s, f.max_speed_rad_s, f.max_dt_s),
-                              self._lower, self._upper)
-        self._lowpass.reset(self._q_cmd)
-        self.has_command = True
+        self._lowpass.reset(self._command(q, stamp_ns))
         return HandOutput(self._q_cmd.copy(), self.retargeter.full_from_active(self._q_cmd), False)
 
     def step_keypoints(self, keypoints_operator: np.ndarray, stamp_ns: int) -> HandOutput:
@@ -98,13 +92,17 @@ class HandChannel:
         solve_s = time.perf_counter() - t0
         if not solution.success:
             return self._hold("solver_failure", solve_s, solution)
-        f = self.spec.filter
-        # the first frame may move one max_dt_s worth from the neutral pose
-        dt_s = f.max_dt_s if self._last_stamp_ns is None else (stamp_ns - self._last_stamp_ns) * 1e-9
-        self._last_stamp_ns = stamp_ns
-        q_smooth = self._lowpass(solution.q_active)
-        q_cmd = limit_step(self._q_cmd, q_smooth, dt_s, f.max_speed_rad_s, f.max_dt_s)
-        self._q_cmd = np.clip(q_cmd, self._lower, self._upper)
-        self.has_command = True
+        self._command(self._lowpass(solution.q_active), stamp_ns)
         return HandOutput(self._q_cmd.copy(), self.retargeter.full_from_active(self._q_cmd), False,
                           None, solve_s, solution)
+
+    def _command(self, q_target: np.ndarray, stamp_ns: int) -> np.ndarray:
+        """The next command towards ``q_target``: no joint faster than ``max_speed_rad_s`` since the last one
+        (the first may move one ``max_dt_s`` worth from the neutral pose), inside the limits."""
+        f = self.spec.filter
+        dt_s = f.max_dt_s if self._last_stamp_ns is None else (stamp_ns - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = stamp_ns
+        self._q_cmd = np.clip(limit_step(self._q_cmd, q_target, dt_s, f.max_speed_rad_s, f.max_dt_s),
+                              self._lower, self._upper)
+        self.has_command = True
+        return self._q_cmd
