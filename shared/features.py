@@ -30,6 +30,18 @@ def image_key(camera: str) -> str:
     return f"{IMAGE_PREFIX}{camera}"
 
 
+def rgb(encoded: bytes, size_wh: tuple[int, int] | None = None) -> np.ndarray:
+    """A camera frame's JPEG/PNG bytes as (H, W, 3) uint8 RGB, resized to ``size_wh`` where it differs."""
+    import io
+
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(encoded)).convert("RGB")
+    if size_wh is not None and img.size != size_wh:
+        img = img.resize(size_wh)
+    return np.asarray(img, dtype=np.uint8)
+
+
 def scene_objects(scene: SceneState) -> list[str]:
     return sorted(b.name for b in scene.bodies if b.name not in ROBOT_BODIES)
 

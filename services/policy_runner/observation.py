@@ -7,7 +7,6 @@ not fit, is a ``PolicyError`` naming what the robot has, before anything runs.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -136,19 +135,9 @@ class ObservationMap:
         if self.objects is not None and latest.scene is not None:
             obs[F.ENVIRONMENT] = F.environment_values(latest.scene, self.objects).astype(np.float32)
         for key, (camera, (h, w)) in self.cameras.items():
-            obs[key] = decode(latest.cameras[camera], (w, h))
+            obs[key] = F.rgb(latest.cameras[camera].data, (w, h))
         return obs
 
     def targets(self, action: np.ndarray) -> dict[Side, tuple[np.ndarray, np.ndarray]]:
         """Per driven side: (arm q, hand q_active) from one action vector."""
         return {s: (action[a].astype(float), action[h].astype(float)) for s, (a, h) in self.action_index.items()}
-
-
-def decode(frame: CameraFrame, size_wh: tuple[int, int]) -> np.ndarray:
-    """A camera frame as (H, W, 3) uint8 RGB at ``size_wh`` (resized where the camera's differs)."""
-    from PIL import Image
-
-    img = Image.open(io.BytesIO(frame.data)).convert("RGB")
-    if img.size != size_wh:
-        img = img.resize(size_wh)
-    return np.asarray(img, dtype=np.uint8)

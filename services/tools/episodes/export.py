@@ -30,7 +30,6 @@ rate, and each episode's file, task and success.
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 from collections.abc import Iterator
@@ -131,14 +130,10 @@ def hold(t_ns: np.ndarray, stream: Stream) -> np.ndarray:
 
 
 def decode_image(data_b64: str, size: tuple[int, int] | None) -> np.ndarray:
+    """A recorded camera frame (its JSON form: base64) as RGB."""
     import base64
 
-    from PIL import Image
-
-    img = Image.open(io.BytesIO(base64.b64decode(data_b64))).convert("RGB")
-    if size is not None and img.size != size:
-        img = img.resize(size)
-    return np.asarray(img, dtype=np.uint8)
+    return F.rgb(base64.b64decode(data_b64), size)
 
 
 def _sides(ep: EpisodeFile) -> list[Side]:
