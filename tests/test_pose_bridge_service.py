@@ -155,10 +155,14 @@ def _good(i: int) -> bytes:
 
 
 class HostileServer:
-    """A gRPC server at the app's path that streams whatever bytes it is given, then idles."""
+    """A gRPC server at the app's path that streams whatever bytes it is given once `go` is set
+    (at once unless `held`), then idles."""
 
-    def __init__(self, messages: list[bytes]) -> None:
+    def __init__(self, messages: list[bytes], held: bool = False) -> None:
         self.messages = messages
+        self.go = threading.Event()
+        if not held:
+            self.go.set()
         self.stop = threading.Event()
         self._pool = futures.ThreadPoolExecutor(max_workers=4)
         self.server = grpc.server(self._pool)
@@ -170,6 +174,9 @@ class HostileServer:
         self.server.start()
 
     def _stream(self, request: pb.HandUpdate, context: grpc.ServicerContext) -> Iterator[bytes]:
+        while not self.go.wait(0.05):
+            if self.stop.is_set() or not context.is_active():
+                return
         for raw in self.messages:
             yield raw
             time.sleep(0.003)
@@ -191,14 +198,20 @@ def test_a_hostile_server_cannot_crash_the_bridge_or_make_it_publish_bad_frames(
     expected = {}
     for reason, _ in bad:
         expected[f"rejected/{reason}"] = expected.get(f"rejected/{reason}", 0) + 1
-    server = HostileServer(messages)
+    server = HostileServer(messages, held=True)
     watch = router.client("watch")
     frames = Frames(watch)
+    stats: list[ServiceStats] = []
+    watch.subscribe(keys.STATS(service="pose-bridge", instance="hostile"), lambda r: stats.append(r.msg))
     try:
         # The server idles after its script; a long silence limit keeps a slow (loaded) run on one stream.
-        with ServiceThread(PoseBridge,
-                           _bridge_config(router, server.port, "hostile", silent_reconnect_after_s=60.0)) as svc:
+        with ServiceThread(PoseBridge, _bridge_config(router, server.port, "hostile", silent_reconnect_after_s=60.0,
+                                                      stats_period_s=0.1)) as svc:
             bridge: PoseBridge = svc.service
+            # The script starts once the bridge's stats reach the watcher: its subscriptions, declared
+            # before, have then reached the bridge too, and no frame goes out before they have.
+            _until(lambda: bool(stats), 15, "the bridge's stats at the watcher")
+            server.go.set()
             _until(lambda: bridge.counters.get("messages") >= len(messages), 10, "every message handled")
             _until(lambda: len(frames.items) >= len(bad) + 1, 15, "the good frames on the bus")  # (a loaded machine)
             time.sleep(0.1)
