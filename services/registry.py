@@ -40,6 +40,8 @@ SERVICES: tuple[ServiceInfo, ...] = (
     ServiceInfo("recorder", "bunny_services.recorder.service", "every stream -> MCAP episodes that open in Foxglove"),
     ServiceInfo("policy-runner", "bunny_services.policy_runner.service",
                 "a learned policy -> joint targets that arm-control and hand-retarget check and apply", pipeline=False),
+    ServiceInfo("view", "bunny_services.view.service",
+                "the running system live in Foxglove (WebSocket), with the operator's controls", pipeline=False),
     ServiceInfo("monitor", "bunny_services.monitor.service",
                 "which services are alive, their state, counters and loop timing", pipeline=False),
 )

@@ -306,6 +306,22 @@ class Bus:
         """Every valid message of any known type on ``key_expr`` (a recorder, a tracer)."""
         return self._subscribe(key_expr, None, callback)
 
+    def subscribe_payloads(self, key_expr: str, callback: Callable[[str, bytes, int], None]) -> zenoh.Subscriber[None]:
+        """``callback(key, payload, received_ns)`` for every sample on ``key_expr``, not decoded: for
+        a consumer that keeps the latest of each stream and decodes only what it uses (the live
+        view decodes ~20 of a stream's 100 messages a second, and none while nobody watches)."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            self.counters.inc(per_key(BusCounter.RECEIVED, key))
+            try:
+                callback(key, sample.payload.to_bytes(), time.time_ns())
+            except Exception:
+                self._reject(key, BusCounter.CALLBACK_ERROR, "callback raised", exc_info=True)
+
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        self._handles.append(sub)
+        return sub
+
     def _subscribe(self, key: str, cls: type[M] | None,
                    callback: Callable[[Received[M]], None]) -> zenoh.Subscriber[None]:
         def on_sample(sample: zenoh.Sample) -> None:

@@ -130,19 +130,22 @@ TOPICS: tuple[Topic[m.Message], ...] = (HAND_FRAMES, HAND_COMMAND, ARM_COMMAND, 
                                         POLICY_TARGET, CONTROL_SOURCE, ESTOP, STATS)
 
 # ---------------------------------------------------------------- requests
-ARM_INIT_RPC = Rpc(_rpc("arm-control", "init"), m.ArmInitRequest, m.CommandReply, "arm-control", ("operator",))
-CLUTCH_RPC = Rpc(_rpc("arm-control", "clutch"), m.ClutchRequest, m.CommandReply, "arm-control", ("operator",))
+#: The live view (``view``) asks what the operator's tools ask: its Foxglove services are operator controls.
+ARM_INIT_RPC = Rpc(_rpc("arm-control", "init"), m.ArmInitRequest, m.CommandReply, "arm-control", ("operator", "view"),
+                   "operator tools, the live view")
+CLUTCH_RPC = Rpc(_rpc("arm-control", "clutch"), m.ClutchRequest, m.CommandReply, "arm-control", ("operator", "view"),
+                 "operator tools, the live view")
 SOURCE_RPC = Rpc(_rpc("arm-control", "source"), m.SourceRequest, m.CommandReply, "arm-control",
                  ("operator", "policy-runner"), "operator tools (bunny policy), policy-runner")
 RESET_RPC = Rpc(_rpc("robot-driver", "reset"), m.ResetRequest, m.CommandReply, "robot-driver", ("operator",))
 ESTOP_RPC = Rpc(_rpc("robot-driver", "estop"), m.EmergencyStopRequest, m.CommandReply, "robot-driver", (MEMBERS,),
                 "any (bunny estop)")
-RELEASE_RPC = Rpc(_rpc("robot-driver", "release"), m.ReleaseRequest, m.CommandReply, "robot-driver", ("operator",),
-                  "operator tools (bunny release)")
+RELEASE_RPC = Rpc(_rpc("robot-driver", "release"), m.ReleaseRequest, m.CommandReply, "robot-driver",
+                  ("operator", "view"), "operator tools (bunny release), the live view")
 CALIBRATE_RPC = Rpc(_rpc("haptics-driver", "calibrate"), m.CalibrateRequest, m.CommandReply, "haptics-driver",
-                    ("operator",))
+                    ("operator", "view"), "operator tools, the live view")
 EPISODE_RPC = Rpc(_rpc("recorder", "episode"), m.EpisodeRequest, m.EpisodeStatus, "recorder",
-                  ("operator", "policy-runner"), "bunny record, policy-runner (its rollouts)")
+                  ("operator", "policy-runner", "view"), "bunny record, policy-runner (its rollouts), the live view")
 
 RPCS: tuple[Rpc[m.Message, m.Message], ...] = (ARM_INIT_RPC, CLUTCH_RPC, SOURCE_RPC, RESET_RPC, ESTOP_RPC, RELEASE_RPC,  # type: ignore[assignment]
                                                CALIBRATE_RPC, EPISODE_RPC)

@@ -213,7 +213,7 @@ class EpisodeStatus(Message):
     """Recorder state (published periodically and returned by every EpisodeRequest)."""
 
     SCHEMA = "bunny.EpisodeStatus"
-    VERSION = (1, 1)  # 1.1: messages_on_disk
+    VERSION = (1, 2)  # 1.1: messages_on_disk; 1.2: episodes_saved
 
     state: Literal["idle", "recording"]
     episode_id: Text = ""
@@ -227,6 +227,7 @@ class EpisodeStatus(Message):
     bytes_written: int = Field(default=0, ge=0)
     success: bool | None = None
     detail: Text = ""
+    episodes_saved: int = Field(default=0, ge=0, description="Episodes this recorder kept since it started")
 
 
 # --------------------------------------------------------------------------- requests

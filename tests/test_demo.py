@@ -11,19 +11,23 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from bunny_services.tools.testing import free_tcp_port
+
 
 @pytest.mark.slow
 def test_bunny_demo_runs_the_pipeline_records_an_episode_and_stops_cleanly(tmp_path: Path) -> None:
     # uncompiled arm solvers: no minutes of gcc (a fresh CI machine's first build) inside a timed test
+    view_port = free_tcp_port()
     out = subprocess.run([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", "8",
-                          "--set-for", "arm-control:solver.codegen=false",
+                          "--set-for", "arm-control:solver.codegen=false", "--view-port", str(view_port),
                           "--out", str(tmp_path), "--json"], capture_output=True, text=True, timeout=240)
     assert out.stdout.strip(), out.stderr[-3000:]
     s = json.loads(out.stdout)  # --json: stdout is the one summary object, nothing else
     assert s["ok"], {k: s.get(k) for k in ("alive", "frames", "frames_reaching_robot", "recording", "exit_codes")}
     assert out.returncode == 0
     assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "haptics-driver",
-            "recorder"} <= set(s["alive"])
+            "recorder", "view"} <= set(s["alive"])
+    assert s["view"] == f"ws://127.0.0.1:{view_port}"  # the live view, on by default
     assert s["rates_hz"]["bunny/vision/hands"] > 60  # ~90 new poses a second from the simulated headset
     assert s["topology"] == "direct"  # one host: the services send to one another
     for path in ("hand", "arm"):

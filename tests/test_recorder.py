@@ -518,7 +518,7 @@ def test_the_foxglove_layout_shows_topics_the_recorder_writes(load_episode: dict
             wanted.add(cfg["imageMode"]["imageTopic"])
         wanted |= {p["value"].split(".")[0] for p in cfg.get("paths", [])}
         if "topicPath" in cfg:
-            wanted.add(cfg["topicPath"])
+            wanted.add(cfg["topicPath"].split(".")[0])
     with open(load_episode["path"], "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert wanted and wanted <= topics, wanted - topics

@@ -159,13 +159,14 @@ class EpisodeManager:
             state="idle", episode_id=ep.episode_id, path=str(ep.path), task=ep.task[:4096],
             elapsed_s=max(0.0, (stop_ns - ep.start_ns) * 1e-9), messages=ep.writer.messages,
             messages_on_disk=ep.writer.messages_on_disk, dropped=ep.writer.dropped,
-            bytes_written=ep.writer.bytes_written, success=ep.success, detail="")
+            bytes_written=ep.writer.bytes_written, success=ep.success, detail="", episodes_saved=self.episodes_saved)
         if discard:
             ep.path.unlink(missing_ok=True)
             detail = "discarded"
             log.info("discarded %s", ep.path)
         else:
             self.episodes_saved += 1
+            status = status.model_copy(update={"episodes_saved": self.episodes_saved})
             detail = f"saved ({reason})" + (f"; {ep.writer.failure}" if ep.writer.failure else "")
             log.info("saved %s: %d messages, %d dropped", ep.path, ep.writer.messages, ep.writer.dropped)
         self.last = status.model_copy(update={"detail": detail[:4096]})
@@ -174,10 +175,9 @@ class EpisodeManager:
     def _idle(self, detail: str) -> EpisodeStatus:
         return self.last.model_copy(update={"detail": detail[:4096]})
 
-    @staticmethod
-    def _status(ep: Episode, detail: str) -> EpisodeStatus:
+    def _status(self, ep: Episode, detail: str) -> EpisodeStatus:
         w = ep.writer
         return EpisodeStatus(state="recording", episode_id=ep.episode_id, path=str(ep.path),
                              task=ep.task, elapsed_s=max(0.0, w.elapsed_s), messages=w.messages,
                              messages_on_disk=w.messages_on_disk, dropped=w.dropped, bytes_written=w.bytes_written,
-                             success=ep.success, detail=detail[:4096])
+                             success=ep.success, detail=detail[:4096], episodes_saved=self.episodes_saved)

@@ -57,9 +57,12 @@ from bunny_services.tools.up import (
     parse_sets,
     robot_arg,
     stack,
+    view_port_free,
 )
 
 SERVICES = (*PIPELINE, "visionpro-sim")
+#: Foxglove's usual WebSocket port.
+VIEW_PORT = 8765
 _REPO = Path(__file__).resolve().parent.parent
 
 
@@ -178,13 +181,17 @@ def _pct(xs: list[float], q: float) -> float | None:
 def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         sets: dict[str, list[str]] | None = None, realtime: bool = False,
         topology: Topology = "direct", colocate: Sequence[str] = CONTROL_PATH,
-        robot: str | None = None, build_wait_s: float = 600.0) -> dict[str, Any]:
+        robot: str | None = None, build_wait_s: float = 600.0, view_port: int | None = VIEW_PORT) -> dict[str, Any]:
+    """``view_port``: the live view's (Foxglove WebSocket) port; None: no view."""
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     avp_port = free_tcp_port()
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="bunny-demo-"))
-    names, left_out = for_robot([n for n in SERVICES if n != "visionpro-sim"], robot)
+    with_view = view_port is not None and view_port_free(view_port)
+    if view_port is not None and not with_view:
+        say(f"port {view_port} is taken: the demo runs without its live view (--view-port another, or --no-view)")
+    names, left_out = for_robot([n for n in SERVICES if n != "visionpro-sim"] + (["view"] if with_view else []), robot)
     boards, board_sets = _glove_boards(tmp) if "haptics-driver" in names else ([], [])
 
     # arm-control compiles its solvers once, in the background on a fresh install (uncompiled until then)
@@ -192,6 +199,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         "haptics-driver": [*board_sets, f"calibration.directory={tmp / 'calibration'}", "calibration.duration_s=2.0"],
         "recorder": [f"output_dir={out_dir}"],
         "pose-bridge": [f"port={avp_port}"],
+        "view": [f"port={view_port}"],
     }
     extra = sets or {}
     services = stack(endpoint, names, router=True,
@@ -210,7 +218,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
     trace = Trace()
     summary: dict[str, Any] = {"router": endpoint, "topology": topology, "colocate": list(colocate), "script": script,
                                "emulated_glove": bool(boards), "robot": robot or DEFAULT_ROBOT,
-                               "left_out": left_out}
+                               "left_out": left_out, "view": f"ws://127.0.0.1:{view_port}" if with_view else None}
     t_start = time.monotonic()
     sup.start()
     try:
@@ -431,6 +439,8 @@ def _print(s: dict[str, Any]) -> None:
     print(f"recording         {rec['path']} ({rec['messages']} messages, {rec['dropped']} dropped, "
           f"{rec['bytes'] / 2**20:.1f} MiB)")
     print("                  open it in Foxglove (File > Open local file) with the layout deploy/foxglove/layout.json")
+    if s.get("view"):
+        print(f"live view         {s['view']} (Foxglove: Open connection > Foxglove WebSocket; same layout)")
     print(f"processes         exit codes {s['exit_codes']}, restarts {s['restarts']}")
     print(f"pipeline          {'OK' if s['ok'] else 'FAILED'}" + (f": {s['error']}" if "error" in s else ""))
 
@@ -454,10 +464,14 @@ def cli(argv: list[str] | None = None) -> int:
                         "list); services that run the default robot only would be left out")
     parser.add_argument("--build-wait", type=float, default=600.0, metavar="S",
                         help="wait up to this long for arm-control's first build of its solvers (default 600 s)")
+    parser.add_argument("--view-port", type=int, default=VIEW_PORT,
+                        help=f"the live view's port (Foxglove WebSocket on the loopback, default {VIEW_PORT})")
+    parser.add_argument("--no-view", action="store_true", help="no live view")
     args = parser.parse_args(argv)
     summary = run(args.script, args.duration, args.out, quiet=args.json, sets=parse_sets(args.set_for),
                   realtime=args.realtime, topology=args.topology, colocate=colocate_arg(args.colocate),
-                  robot=robot_arg(args.robot), build_wait_s=args.build_wait)
+                  robot=robot_arg(args.robot), build_wait_s=args.build_wait,
+                  view_port=None if args.no_view else args.view_port)
     if args.json:
         print(json.dumps(summary, default=str))
     else:

@@ -23,6 +23,7 @@ from bunny.keys import Topic
 from bunny.messages import (
     SIDES,
     ArmJointCommand,
+    BodyPose,
     CameraFrame,
     HandJointCommand,
     HandPose,
@@ -30,6 +31,7 @@ from bunny.messages import (
     HapticCommand,
     JointState,
     Message,
+    SceneState,
     TactileFrame,
 )
 
@@ -71,6 +73,21 @@ def test_jpeg(width: int = 320, height: int = 240) -> bytes:
     return buf.getvalue()
 
 
+def _scene(seq: int, now_ns: int) -> SceneState:
+    """The simulation's objects where they stand, the toy sliding a little (its 50 Hz ground truth)."""
+    from bunny.frames import quat_to_matrix
+    from bunny.workcell import object_poses
+
+    bodies = []
+    for name, (pos, quat) in object_poses(None).items():
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = quat_to_matrix(tuple(quat)), pos
+        if name == "toy":
+            T[1, 3] += 0.05 * np.sin(seq / 50)
+        bodies.append(BodyPose(name=name, T_world_body=T))
+    return SceneState(stamp_ns=now_ns, seq=seq, sim_time_s=seq / 50, bodies=bodies)
+
+
 def nominal_streams(cameras: bool = True, jpeg: bytes | None = None) -> list[Stream]:
     streams = [Stream(keys.HAND_FRAMES, 90.0, lambda s, now: HandTrackingFrame(
         seq=s, capture_stamp_ns=now, receive_stamp_ns=now, left=_hand_pose(now * 1e-9),
@@ -95,6 +112,7 @@ def nominal_streams(cameras: bool = True, jpeg: bytes | None = None) -> list[Str
             Stream(keys.HAPTIC_COMMAND(side=side), 100.0, lambda s, now, side=side: HapticCommand(
                 side=side, stamp_ns=now, source_seq=s, pwm=np.full(5, s % 256, dtype=np.uint8))),
         ]
+    streams.append(Stream(keys.SIM_SCENE, 50.0, _scene))
     if cameras:
         data = jpeg if jpeg is not None else test_jpeg()
         for name in ("front", "top"):

@@ -295,6 +295,19 @@ def _flags(flag: str, values: Sequence[str]) -> list[str]:
     return [a for v in values for a in (flag, v)]
 
 
+def view_port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether the live view could listen on ``port`` (another program, a second demo, may hold it)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a server binds: TIME_WAIT is no owner
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
 def robot_arg(text: str | None) -> str | None:
     """``--robot``: a shipped robot's name, or a robot file (made absolute: the services may start
     elsewhere); it must load here, before anything starts."""
@@ -356,8 +369,10 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", metavar="NAME_OR_FILE", help=f"the robot (default {DEFAULT_ROBOT}; bunny robots "
                         "list); services that run the default robot only are left out")
     parser.add_argument("--log-format", choices=["text", "json"], default="text")
+    parser.add_argument("--no-view", action="store_true", help="no live view (bunny view, on by default: Foxglove "
+                        "WebSocket on 127.0.0.1:8765)")
     args = parser.parse_args(argv)
-    names = args.only.split(",") if args.only else list(PIPELINE)
+    names = args.only.split(",") if args.only else [*PIPELINE, *([] if args.no_view else ["view"])]
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
     names, left_out = for_robot(names, robot_arg(args.robot))
     try:
