@@ -68,3 +68,10 @@ services:
       - ${BUNNY_TLS_DIR}/ca.pem:/etc/bunny/tls/ca.pem:ro
       - ${BUNNY_TLS_DIR}/recorder.pem:/etc/bunny/tls/client.pem:ro
       - ${BUNNY_TLS_DIR}/recorder.key:/etc/bunny/tls/client.key:ro
+
+  view:
+    environment: *tls-env
+    volumes:
+      - ${BUNNY_TLS_DIR}/ca.pem:/etc/bunny/tls/ca.pem:ro
+      - ${BUNNY_TLS_DIR}/view.pem:/etc/bunny/tls/client.pem:ro
+      - ${BUNNY_TLS_DIR}/view.key:/etc/bunny/tls/client.key:ro

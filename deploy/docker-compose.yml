@@ -163,6 +163,22 @@ services:
       test: ["CMD", "bunny", "monitor", "--set", "duration_s=3", "--set", "expect=[recorder]",
              "--set", "instance=healthcheck-recorder", "--log-level", "warning"]
 
+  # The live view (Foxglove WebSocket): inside its container it binds every address (expose=true:
+  # the container's own network); the host publishes it on its loopback alone, as the router's port.
+  view:
+    <<: *bunny
+    command: ["view"]
+    environment:
+      <<: *bunny-env
+      BUNNY_HOST: 0.0.0.0
+      BUNNY_EXPOSE: "true"
+    ports:
+      - "127.0.0.1:8765:8765/tcp"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "bunny", "monitor", "--set", "duration_s=3", "--set", "expect=[view]",
+             "--set", "instance=healthcheck-view", "--log-level", "warning"]
+
 volumes:
   solver-cache:
   haptics-calibration:

@@ -49,6 +49,9 @@ SERVICES: tuple[ServiceInfo, ...] = (
 BY_NAME: dict[str, ServiceInfo] = {s.name: s for s in SERVICES}
 #: The pipeline's services, in start order.
 PIPELINE: tuple[str, ...] = tuple(s.name for s in SERVICES if s.pipeline)
+#: What ``bunny up`` starts by default and the deployments (compose, systemd) run: the pipeline and
+#: its live view (``bunny up --no-view`` leaves the view out).
+DEPLOYED: tuple[str, ...] = (*PIPELINE, "view")
 #: The control path's real-time priorities (``bunny up --realtime``, systemd units, compose). The
 #: robot-driver, the safety layer, preempts everything; then the motion path; then the touch
 #: feedback. The recorder stays normal: it buffers. So does the router: routed, real-time, it

@@ -25,8 +25,10 @@ channels keep every message. Pure logic: no bus, no file.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import foxglove.messages as fm
@@ -56,6 +58,8 @@ from bunny.robots import (
     load_spheres,
 )
 from bunny.robots.robotfile import HAND_PREFIX, Robot
+
+log = logging.getLogger("bunny.foxglove")
 
 TF_TOPIC = "/tf"
 SPHERES_TOPIC = "/scene/collision_spheres"
@@ -370,11 +374,7 @@ def robot_visuals(side: Side, robot: Robot | None = None) -> dict[str, list[Visu
         out: dict[str, list[Visual]] = {}
         for prefix, path, text in parts:
             model = pin.buildModelFromXML(text)
-            if path is None:
-                geoms = pin.buildGeomFromUrdfString(model, text, pin.GeometryType.VISUAL)
-            else:
-                geoms = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.VISUAL,
-                                              package_dirs=[str(path.parent)])
+            geoms = _geometry(pin, model, path, text)
             for g in geoms.geometryObjects:
                 frame = model.frames[g.parentFrame]
                 T = (frame.placement.inverse() * g.placement).homogeneous
@@ -383,6 +383,19 @@ def robot_visuals(side: Side, robot: Robot | None = None) -> dict[str, list[Visu
                     out.setdefault(prefix + frame.name, []).append(visual)
         _VISUALS[key] = out
     return _VISUALS[key]
+
+
+def _geometry(pin: Any, model: Any, path: Path | None, text: str) -> Any:
+    """The URDF's visual geometry; its collision geometry where the visual meshes are not there
+    (a package may ship only what the simulation needs: the LEAP hand's collision meshes)."""
+    for kind in (pin.GeometryType.VISUAL, pin.GeometryType.COLLISION):
+        try:
+            if path is None:
+                return pin.buildGeomFromUrdfString(model, text, kind)
+            return pin.buildGeomFromUrdf(model, str(path), kind, package_dirs=[str(path.parent)])
+        except ValueError as exc:
+            log.info("%s: %s geometry not drawn: %s", path, kind, exc)
+    return pin.GeometryModel()
 
 
 def _visual(geo: Any, T: np.ndarray, scale: np.ndarray) -> Visual | None:

@@ -35,14 +35,14 @@ from bunny.bus import DEFAULT_CONNECT, Bus, BusConfig
 from bunny.service import Service, ServiceConfig, load_config
 from bunny_services.cli import SERVICES
 from bunny_services.recorder.config import RecorderConfig
-from bunny_services.registry import PIPELINE, REALTIME
+from bunny_services.registry import DEPLOYED, REALTIME
 from bunny_services.tools.testing import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 ZENOH_VERSION = importlib.metadata.version("eclipse-zenoh")
 #: bus members run from the bunny image; the router is zenohd; the monitor only checks health.
-BUS_SERVICES = sorted(set(PIPELINE) - {"router"})
+BUS_SERVICES = sorted(set(DEPLOYED) - {"router"})
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 

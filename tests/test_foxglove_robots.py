@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 from robot_files import xarm7_leap
 
-from bunny.foxglove import SPHERES_TOPIC, TF_TOPIC, FoxgloveConverter, VizMessage, schema_of
+from bunny.foxglove import ROBOT_TOPIC, SPHERES_TOPIC, TF_TOPIC, FoxgloveConverter, VizMessage, schema_of
 from bunny.messages import JointState, TactileFrame
 from bunny.robots.mjscene import scene_spec
 from bunny.robots.robotfile import load_robot
@@ -52,10 +52,17 @@ def test_tf_of_a_leap_hand_on_an_xarm_agrees_with_the_simulation(tmp_path: Path)
         np.testing.assert_allclose([t.x, t.y, t.z], data.body(f"left_hand_{tip}").xpos, atol=1e-9)
     t = by_frame["left/link7"].translation
     np.testing.assert_allclose([t.x, t.y, t.z], data.body("left_link7").xpos, atol=1e-9)
-    # Every scene entity (collision spheres, touch) hangs on a frame /tf publishes.
+    # Every scene entity (collision spheres, touch, the robot's links) hangs on a frame /tf publishes.
     spheres = decoded(out[SPHERES_TOPIC])
+    links = decoded(out[ROBOT_TOPIC])  # the robot drawn from its URDFs: the LEAP hand's meshes, the xArm's shapes
+    drawn = {e.frame_id: e for e in links.entities}
+    # (the package ships the LEAP hand's collision geometry only: drawn from it, boxes and fingertip meshes)
+    assert {"left/link3", "left/hand_palm_lower_left", "left/hand_fingertip"} <= set(drawn)
+    assert drawn["left/link3"].cylinders and drawn["left/hand_palm_lower_left"].cubes
+    tip = drawn["left/hand_fingertip"].triangles
+    assert tip and len(tip[0].points) % 3 == 0 and len(tip[0].points) > 30
     touch = decoded(next(conv.convert("bunny/robot/left/tactile", TactileFrame(
         side=side, stamp_ns=1, seq=0, fsr_counts=np.array([0, 500, 1000, 4095], dtype=np.uint16)), 1)))
     assert len(touch.entities) == 4 and spheres.entities
-    for entity in [*spheres.entities, *touch.entities]:
+    for entity in [*spheres.entities, *touch.entities, *links.entities]:
         assert entity.frame_id in by_frame, entity.frame_id

@@ -29,7 +29,7 @@ from typing import Literal
 from bunny import exitreport
 from bunny.logs import fields, setup_logging
 from bunny.service import DEFAULT_ROBOT
-from bunny_services.registry import BY_NAME, CONTROL_PATH, PIPELINE, REALTIME
+from bunny_services.registry import BY_NAME, CONTROL_PATH, DEPLOYED, PIPELINE, REALTIME
 
 log = logging.getLogger("bunny.up")
 
@@ -372,7 +372,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-view", action="store_true", help="no live view (bunny view, on by default: Foxglove "
                         "WebSocket on 127.0.0.1:8765)")
     args = parser.parse_args(argv)
-    names = args.only.split(",") if args.only else [*PIPELINE, *([] if args.no_view else ["view"])]
+    names = args.only.split(",") if args.only else [n for n in DEPLOYED if not (args.no_view and n == "view")]
     names = [n for n in names + [e for e in args.extra.split(",") if e] if n and n not in args.without.split(",")]
     names, left_out = for_robot(names, robot_arg(args.robot))
     try:
