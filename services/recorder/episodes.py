@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bunny.messages import EpisodeRequest, EpisodeStatus
+from bunny.messages import EpisodeRequest, EpisodeStatus, ServiceStats
 from bunny_services.recorder.writer import EpisodeWriter, Item, WriterSettings, metadata_strings
 
 log = logging.getLogger("bunny.recorder.episodes")
@@ -73,6 +73,11 @@ class EpisodeManager:
     def submit(self, item: Item) -> bool:
         episode = self.episode
         return episode.writer.submit(item) if episode is not None else False
+
+    def observe_stats(self, stats: ServiceStats, t_ns: int) -> None:
+        episode = self.episode
+        if episode is not None:
+            episode.writer.observe_stats(stats, t_ns)
 
     # -- requests
     def handle(self, req: EpisodeRequest) -> EpisodeStatus:

@@ -67,6 +67,7 @@ class Recorder(Service[RecorderConfig]):
 
     def _on_stats(self, r: Received[ServiceStats]) -> None:
         self._keep(self._stats, f"{r.msg.service}/{r.msg.instance}", r.msg)
+        self.episodes.observe_stats(r.msg, r.received_ns)
 
     def _keep(self, table: dict[str, Any], name: str, value: Any) -> None:
         """Any session can announce a name: the tables stop growing at ``max_services`` names."""

@@ -35,7 +35,7 @@ from mcap.writer import CompressionType, Writer
 from bunny import jsonform
 from bunny.foxglove import FoxgloveConverter, schema_of
 from bunny.jsonform import MCAP_PROFILE
-from bunny.messages import Message
+from bunny.messages import Message, ServiceStats
 from bunny.robots.robotfile import Robot
 
 log = logging.getLogger("bunny.recorder.writer")
@@ -157,6 +157,11 @@ class EpisodeWriter:
             self.dropped += 1
             self._stats(item.key).dropped += 1
         return False
+
+    def observe_stats(self, stats: ServiceStats, t_ns: int) -> None:
+        """A service's stats (not written): the 3D scene's arms turn red or amber after a clamp or a hold."""
+        if self._converter is not None:
+            self._converter.tint.observe(stats, t_ns)
 
     def finish(self, metadata: dict[str, dict[str, str]] | None = None) -> None:
         """Stop accepting, write what is queued (for at most ``drain_s``; the rest is counted as
