@@ -158,6 +158,23 @@ def test_an_episode_with_a_hole_is_left_out_and_the_report_says_where_and_how_lo
     assert filled.steps == 21 and not filled.skipped
 
 
+def test_touch_in_the_state_for_policies_that_read_only_the_state(episodes: list[Path], dataset: Path,
+                                                                  tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "touch"
+    export_lerobot(episodes, root, fps=10, images=False, state_with_tactile=True)
+    f = json.loads((root / "meta/info.json").read_text())["features"]
+    plain = json.loads((dataset / "meta/info.json").read_text())["features"]
+    names = plain["observation.state"]["names"] + plain["observation.tactile"]["names"]
+    assert f["observation.state"]["names"] == names and f["observation.state"]["shape"] == [34 + 30]
+    rows = pq.read_table(root / "data/chunk-000/file-000.parquet").to_pydict()
+    state, touch = np.array(rows["observation.state"]), np.array(rows["observation.tactile"])
+    np.testing.assert_array_equal(state[:, 34:], touch)  # the same values, appended
+    with pytest.raises(ExportError, match="no touch sensors"):
+        export_lerobot(episodes, tmp_path / "none", fps=10, images=False, tactile=False, state_with_tactile=True)
+
+
 def test_odd_image_sizes_and_fractional_fps_are_refused_with_the_fix(episodes: list[Path], tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="positive whole number"):
         export_lerobot(episodes, tmp_path / "a", fps=7.5)  # type: ignore[arg-type]

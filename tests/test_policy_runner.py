@@ -42,7 +42,7 @@ from bunny_services.arm_control.service import ArmControl
 from bunny_services.hand_retarget.config import HandRetargetConfig
 from bunny_services.hand_retarget.service import HandRetarget
 from bunny_services.policy_runner.config import PolicyRunnerConfig
-from bunny_services.policy_runner.observation import ObservationMap
+from bunny_services.policy_runner.observation import Latest, ObservationMap
 from bunny_services.policy_runner.policy import ActionChunks, Feature, PolicyError
 from bunny_services.policy_runner.service import PolicyRunner
 from bunny_services.tools.control import cli as control_cli
@@ -147,6 +147,21 @@ def test_features_are_matched_to_the_robot_by_name_and_a_mismatch_names_what_the
     unnamed.inputs = {STATE: Feature(STATE, (5,))}
     with pytest.raises(PolicyError, match="has 5 values and no names; the robot's state's joints are 34"):
         ObservationMap.build(unnamed, ROBOT)
+    # a state with the touch sensors appended (bunny export --tactile-in-state) reads them from TactileFrame
+    touch = Reach()
+    sensors = [f"left/{n}" for n in ROBOT.spec.hands["left"].sensor_names]
+    touch.inputs = {STATE: Feature(STATE, (36,), (*STATE_NAMES, sensors[0], sensors[5]))}
+    m = ObservationMap.build(touch, ROBOT)
+    latest = Latest()
+    for side in SIDES:
+        latest.states[side] = JointState(side=side, stamp_ns=1, seq=0, arm_q_rad=np.full(7, 0.1),
+                                         arm_dq_rad_s=np.zeros(7), arm_effort_nm=np.zeros(7),
+                                         hand_q_rad=np.full(10, 0.2), hand_dq_rad_s=np.zeros(10),
+                                         hand_effort=np.zeros(10))
+    assert m.missing(latest) == "tactile left"
+    latest.tactile["left"] = TactileFrame(side="left", stamp_ns=1, seq=0, fsr_counts=np.arange(30, dtype=np.uint16))
+    obs = m.observation(latest)[STATE]
+    assert m.missing(latest) is None and obs.shape == (36,) and list(obs[-2:]) == [0.0, 5.0]
     half = Reach()
     half.action = Feature(ACTION, (3,), ("left/joint1", "left/joint2", "left/joint3"))
     with pytest.raises(PolicyError, match="drives part of the left side only: it lacks left/joint4"):

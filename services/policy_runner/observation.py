@@ -55,7 +55,7 @@ class ObservationMap:
     """Where each element of each input comes from, and where each action element goes."""
 
     robot: Robot
-    state: list[tuple[Side, str, int]] | None = None  # (side, "arm" | "hand", index)
+    state: list[tuple[Side, str, int]] | None = None  # (side, "arm" | "hand" | "tactile", index)
     tactile: list[tuple[Side, int]] | None = None
     objects: list[str] | None = None
     cameras: dict[str, tuple[str, tuple[int, int]]] = field(default_factory=dict)  # key -> (camera, (H, W))
@@ -66,14 +66,18 @@ class ObservationMap:
         m = cls(robot)
         for key, feature in policy.inputs.items():
             if key == F.STATE:
+                sensors = [f"{s}/{n}" for s in SIDES for n in robot.spec.hands[s].sensor_names]
                 names = [n for s in SIDES for n in _state_names(robot, s)]
                 m.state = []
-                for n in _names(feature, names, "state's joints"):
-                    side, joint = n.split("/", 1)
+                # the joints, and the touch sensors where the export appended them (--tactile-in-state)
+                known = names + [n for n in sensors if n not in names] if feature.names is not None else names
+                for n in _names(feature, known, "state's joints"):
+                    side, name = n.split("/", 1)
                     arm = robot.arm[side].joint_names  # type: ignore[index]
-                    part = "arm" if joint in arm else "hand"
-                    index = (arm if part == "arm" else robot.hands[side].full_joint_names).index(joint)  # type: ignore[index]
-                    m.state.append((side, part, index))  # type: ignore[arg-type]
+                    hand = robot.hands[side].full_joint_names  # type: ignore[index]
+                    part = "arm" if name in arm else "hand" if name in hand else "tactile"
+                    table = {"arm": arm, "hand": hand, "tactile": robot.spec.hands[side].sensor_names}[part]  # type: ignore[index]
+                    m.state.append((side, part, list(table).index(name)))  # type: ignore[arg-type]
             elif key == F.TACTILE:
                 names = [f"{s}/{n}" for s in SIDES for n in robot.spec.hands[s].sensor_names]
                 m.tactile = [(n.split("/", 1)[0], robot.spec.hands[n.split("/", 1)[0]].sensor_names.index(  # type: ignore[misc, index]
@@ -117,6 +121,8 @@ class ObservationMap:
         """What the observation still lacks (None: complete)."""
         if self.state is not None and (need := {s for s, _, _ in self.state} - set(latest.states)):
             return f"joint state {', '.join(sorted(need))}"
+        if self.state is not None and (need := {s for s, p, _ in self.state if p == "tactile"} - set(latest.tactile)):
+            return f"tactile {', '.join(sorted(need))}"
         if self.tactile is not None and (need := {s for s, _ in self.tactile} - set(latest.tactile)):
             return f"tactile {', '.join(sorted(need))}"
         if self.objects is not None and latest.scene is None:
@@ -128,8 +134,7 @@ class ObservationMap:
     def observation(self, latest: Latest) -> dict[str, np.ndarray]:
         obs: dict[str, np.ndarray] = {}
         if self.state is not None:
-            obs[F.STATE] = np.array([(latest.states[s].arm_q_rad if p == "arm" else latest.states[s].hand_q_rad)[i]
-                                     for s, p, i in self.state], np.float32)
+            obs[F.STATE] = np.array([self._state_value(latest, s, p, i) for s, p, i in self.state], np.float32)
         if self.tactile is not None:
             obs[F.TACTILE] = np.array([latest.tactile[s].fsr_counts[i] for s, i in self.tactile], np.float32)
         if self.objects is not None and latest.scene is not None:
@@ -137,6 +142,13 @@ class ObservationMap:
         for key, (camera, (h, w)) in self.cameras.items():
             obs[key] = F.rgb(latest.cameras[camera].data, (w, h))
         return obs
+
+    @staticmethod
+    def _state_value(latest: Latest, side: Side, part: str, i: int) -> float:
+        if part == "tactile":
+            return float(latest.tactile[side].fsr_counts[i])
+        state = latest.states[side]
+        return float((state.arm_q_rad if part == "arm" else state.hand_q_rad)[i])
 
     def targets(self, action: np.ndarray) -> dict[Side, tuple[np.ndarray, np.ndarray]]:
         """Per driven side: (arm q, hand q_active) from one action vector."""

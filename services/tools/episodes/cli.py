@@ -195,6 +195,9 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-images", action="store_true")
     p.add_argument("--image-size", metavar="WxH", help="resize images, e.g. 320x240")
     p.add_argument("--no-tactile", action="store_true")
+    p.add_argument("--tactile-in-state", action="store_true",
+                   help="lerobot: also append the touch sensors to observation.state (ACT and Diffusion Policy read "
+                        "only the state and images)")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
     p.add_argument("--max-gap-s", type=float, default=MAX_GAP_S,
                    help="the longest hole in a stream filled by interpolation; an episode with a longer one is "
@@ -211,7 +214,10 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
         if args.format == "lerobot":
             if args.rate_hz != int(args.rate_hz):
                 raise ExportError(f"--fps must be a whole number for LeRobot, not {args.rate_hz:g}")
-            rep = export_lerobot(args.files, args.out, fps=int(args.rate_hz), robot=robot, **common)
+            rep = export_lerobot(args.files, args.out, fps=int(args.rate_hz), robot=robot,
+                                 state_with_tactile=args.tactile_in_state, **common)
+        elif args.tactile_in_state:
+            raise ExportError("--tactile-in-state is for --format lerobot (zarr keeps tactile as its own array)")
         else:
             rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, robot=robot, **common)
     except (ExportError, RobotFileError, OSError) as exc:

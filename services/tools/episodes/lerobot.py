@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, cast
@@ -253,11 +253,22 @@ def _write_tasks(path: Path, tasks: dict[str, int]) -> None:
     pq.write_table(table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}), path)
 
 
+def tactile_in_state(a: Aligned) -> Aligned:
+    """The touch sensors appended to ``observation.state`` (names ``{side}/<sensor>``), for the
+    policies that read only the state and images (ACT, Diffusion Policy): the way to train one with
+    touch. ``observation.tactile`` stays as it is."""
+    if a.tactile_force is None:
+        raise ExportError("--tactile-in-state: the episode has no touch sensors (or --no-tactile)")
+    return replace(a, state=np.concatenate([a.state, a.tactile_force], axis=1),
+                   state_names=[*a.state_names, *a.tactile_sites])
+
+
 def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bool = True,
                    image_size: tuple[int, int] | None = None, tactile: bool = True, overwrite: bool = False,
                    only_success: bool = False, robot: Robot | None = None, max_gap_s: float = MAX_GAP_S,
-                   codec: str = VIDEO_CODEC) -> ExportReport:
-    """Write ``paths`` as one LeRobotDataset at ``output`` (its ``root``); one episode at a time in memory."""
+                   codec: str = VIDEO_CODEC, state_with_tactile: bool = False) -> ExportReport:
+    """Write ``paths`` as one LeRobotDataset at ``output`` (its ``root``); one episode at a time in memory.
+    ``state_with_tactile``: :func:`tactile_in_state`."""
     from bunny_services.tools.episodes.export import recorded_robot
 
     if int(fps) != fps or fps <= 0:
@@ -273,6 +284,8 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
     try:
         for ep, a in aligned_episodes(paths, skipped, only_success=only_success, rate_hz=float(fps), images=images,
                                       image_size=image_size, tactile=tactile, robot=robot, max_gap_s=max_gap_s):
+            if state_with_tactile:
+                a = tactile_in_state(a)
             if first is None:
                 first = ep
                 writer.declare(a, robot if robot is not None else recorded_robot(ep))
