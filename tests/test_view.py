@@ -291,3 +291,20 @@ def test_garbage_stalled_and_greedy_viewers_cost_the_view_nothing_and_the_estop_
         view.terminate()
         view.wait(10)
         log.close()
+
+
+def test_an_estop_is_answered_while_another_control_waits_for_a_service_that_is_not_there(
+        router: InProcessRouter, view: View, node_client: list[str]) -> None:
+    served = Served(router.client("robot-driver"))
+    url = f"ws://127.0.0.1:{view.live.port}"
+    waiting = subprocess.Popen([*node_client, url, json.dumps(
+        {"watch_s": 0.2, "calls": [{"service": "/episode/start", "request": {"task": "x"}}]})],  # no recorder: 2 s
+        stdout=subprocess.PIPE, text=True)
+    time.sleep(0.7)  # its call is in the view, waiting
+    got = run_client(node_client, view.live.port, {"watch_s": 0.1, "calls": [
+        {"service": "/estop", "request": {"reason": "now"}}]})
+    estop = got["calls"][0]
+    assert estop["ok"] and estop["response"]["ok"] and estop["ms"] < 1000, estop
+    episode = json.loads(waiting.communicate(timeout=30)[0])["calls"][0]
+    assert not episode["ok"] and "did not answer" in episode["message"]
+    assert [e.reason for e in served.estops] == ["now"]
