@@ -40,7 +40,7 @@ from bunny_services.tools.testing import ServiceProcess, free_tcp_port, wait_for
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 CERT_DIR_IN_CONFIGS = "/etc/bunny/tls/"
 IDENTITIES = ["robot-driver", "arm-control", "hand-retarget", "recorder", "monitor", "intruder", "operator",
-              "haptics-driver", "pose-bridge"]
+              "haptics-driver", "pose-bridge", "view"]
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for test certificates")
 
@@ -228,13 +228,14 @@ RPC_TABLE = [
     (keys.RESET_RPC, ResetRequest(seed=1), "robot-driver", "operator", "recorder"),
     (keys.ARM_INIT_RPC, ArmInitRequest(mode="align_center"), "arm-control", "operator", "hand-retarget"),
     (keys.CLUTCH_RPC, ClutchRequest(engaged=True), "arm-control", "operator", "pose-bridge"),
+    (keys.CLUTCH_RPC, ClutchRequest(engaged=False), "arm-control", "view", "hand-retarget"),  # the view's controls
     (keys.CALIBRATE_RPC, CalibrateRequest(), "haptics-driver", "operator", "robot-driver"),
     (keys.EPISODE_RPC, EpisodeRequest(action="mark"), "recorder", "operator", "arm-control"),
 ]
 
 
 @pytest.mark.parametrize(("rpc", "request_msg", "owner", "allowed", "denied"), RPC_TABLE,
-                         ids=[row[0].key.split("/@rpc/")[1] for row in RPC_TABLE])
+                         ids=[f"{row[0].key.split('/@rpc/')[1]}-by-{row[3]}" for row in RPC_TABLE])
 def test_a_request_is_served_by_its_owner_alone_and_asked_only_by_whom_the_table_allows(
         secure: SecureBus, rpc: keys.Rpc[Message, Message], request_msg: Message, owner: str, allowed: str,
         denied: str) -> None:
