@@ -133,7 +133,7 @@ def test_the_layouts_buttons_call_the_views_controls_with_requests_they_accept(v
 
 def test_the_arm_turns_red_after_a_clamp_and_the_objects_stand_on_the_table(
         view: View, traffic: Bus, node_client: list[str]) -> None:
-    time.sleep(1.0)
+    time.sleep(2.0)  # the clamp gauge has grown once (after 1 s): the left arm is red from then on
     got = run_client(node_client, view.live.port, {"watch_s": 3, "keep_last": True,
                                                    "subscribe": ["/scene/robot", "/scene/objects"]})
     channels = {c["topic"]: c for c in got["channels"]}
