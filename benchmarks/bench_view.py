@@ -75,13 +75,41 @@ def run(mode: str, duration_s: float) -> dict[str, Any]:
             "view_cpu": s["cpu_percent"].get("view"), "all_cpu": sum(s["cpu_percent"].values())}
 
 
+def channel_table(duration_s: float, watch_s: float = 15.0) -> list[dict[str, Any]]:
+    """What a viewer gets: one demo with the view, a client reading every channel for ``watch_s``."""
+    port = _free_port()
+    demo = subprocess.Popen([sys.executable, "-m", "bunny_services.cli", "demo", "--duration", str(duration_s),
+                             "--json", "--out", "/tmp/bunny-bench-view", "--view-port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while True:
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.2)
+        time.sleep(3.0)  # every stream once through the view
+        done = subprocess.run(["node", str(CLIENT), f"ws://127.0.0.1:{port}", json.dumps({"watch_s": watch_s})],
+                              capture_output=True, text=True, timeout=watch_s + 60)
+        got = json.loads(done.stdout.strip().splitlines()[-1])
+    finally:
+        demo.wait(duration_s + 300)
+    return sorted(({"topic": c["topic"], "schema": c["schemaName"], "per_s": c["count"] / watch_s,
+                    "kib_per_s": c["bytes"] / watch_s / 1024} for c in got["channels"]), key=lambda c: c["topic"])
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--rounds", type=int, default=1, help="each mode this many times, alternating")
     parser.add_argument("--modes", default=",".join(MODES))
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--channels", action="store_true", help="instead: the channel table a reading viewer gets")
     args = parser.parse_args()
+    if args.channels:
+        table = channel_table(max(args.duration, 25.0))
+        for c in table:
+            print(f"{c['topic']:40} {c['schema']:28} {c['per_s']:7.1f}/s {c['kib_per_s']:9.1f} KiB/s")
+        return 0
     modes = args.modes.split(",")
     rows = [run(m, args.duration) for _ in range(args.rounds) for m in modes]
     if args.json:
