@@ -22,7 +22,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -87,8 +87,10 @@ class ProcessSpec:
 #: Scheduling: stand-ins for hardware that has its own processor in reality (the emulated glove
 #: boards: an AVR each) yield the CPU to the services. The recorder does not: niced, it fell
 #: seconds behind on a loaded 2-core machine (a backlog to drain at stop, lost on a kill).
+#: The live view is a viewing aid: it yields the CPU to the pipeline too (on the 2-core VM, at
+#: normal priority its 10-20 % of a core raised the arm path's p50 by half: benchmarks/bench_view.py).
 #: Raising niceness needs no privileges.
-NICE: dict[str, int] = {"glove": 10}
+NICE: dict[str, int] = {"glove": 10, "view": 10}
 
 
 @dataclass(frozen=True)
@@ -287,7 +289,8 @@ def stack(endpoint: str, names: Sequence[str], *, router: bool, sets: dict[str, 
                                             *_flags("--set-for", per_member)).command
                 specs.append(ProcessSpec("+".join(group), command))
         else:
-            specs.append(ProcessSpec.bunny(name, "--connect", endpoint, *_flags("--set", settings(name))))
+            spec = ProcessSpec.bunny(name, "--connect", endpoint, *_flags("--set", settings(name)))
+            specs.append(replace(spec, nice=NICE.get(name, 0)))
     return specs
 
 
