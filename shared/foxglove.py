@@ -70,6 +70,7 @@ OBJECTS_TOPIC = "/scene/objects"
 #: The scene's fixed parts (spheres, robot links: frame-locked) are re-sent this often, for a viewer
 #: that joins late or seeks in a recording.
 SPHERES_PERIOD_NS = 1_000_000_000
+RECOLOUR_NS = 500_000_000
 #: How long an arm stays red (clamped) or amber (held) after the stats that said so.
 TINT_HOLD_NS = 1_500_000_000
 WORLD = "world"
@@ -205,6 +206,7 @@ class FoxgloveConverter:
         self._last_ns: dict[str, int] = {}
         self._spheres_ns: dict[Side, int] = {}
         self._robot_drawn: dict[Side, tuple[int, str]] = {}
+        self._robot_bytes: dict[tuple[Side, str], bytes] = {}
         self._kin: dict[Side, ArmHandKinematics] = {}
         self.tint = CommandTint()
 
@@ -257,10 +259,15 @@ class FoxgloveConverter:
                              collision_spheres(msg.side, msg.stamp_ns, self.robot).encode())
         state = self.tint.state(msg.side, t_ns)
         drawn = self._robot_drawn.get(msg.side)
-        if drawn is None or drawn[1] != state or not 0 <= msg.stamp_ns - drawn[0] < SPHERES_PERIOD_NS:
+        age_ns = None if drawn is None else msg.stamp_ns - drawn[0]
+        # a colour change at most twice a second: a mesh-heavy hand is costly to encode
+        if drawn is None or age_ns is None or not 0 <= age_ns < SPHERES_PERIOD_NS or (
+                drawn[1] != state and age_ns >= RECOLOUR_NS):
             self._robot_drawn[msg.side] = (msg.stamp_ns, state)
-            yield VizMessage(ROBOT_TOPIC, fm.SceneUpdate,
-                             robot_links(msg.side, msg.stamp_ns, kin.frames, self.robot, state).encode())
+            key = (msg.side, state)
+            if key not in self._robot_bytes:  # frame-locked entities: the first stamp serves every redraw
+                self._robot_bytes[key] = robot_links(msg.side, msg.stamp_ns, kin.frames, self.robot, state).encode()
+            yield VizMessage(ROBOT_TOPIC, fm.SceneUpdate, self._robot_bytes[key])
 
     def _tactile(self, msg: TactileFrame) -> VizMessage:
         counts = msg.fsr_counts.astype(float)

@@ -61,7 +61,8 @@ def test_bunny_demo_runs_a_robot_no_one_here_wrote_from_its_robot_file(tmp_path:
                           "--out", str(tmp_path / "rec"), "--json"], capture_output=True, text=True, timeout=300)
     assert out.stdout.strip(), out.stderr[-3000:]
     s = json.loads(out.stdout)
-    assert s["ok"], {k: s.get(k) for k in ("error", "alive", "frames", "frames_reaching_robot", "recording")}
+    assert s["ok"], {k: s.get(k) for k in ("error", "alive", "frames", "frames_reaching_robot", "recording",
+                                           "exit_codes", "left_out")}
     assert s["robot"] == str(robot) and s["left_out"] == []
     assert {"router", "robot-driver", "arm-control", "hand-retarget", "pose-bridge", "recorder",
             "haptics-driver"} <= set(s["alive"])
