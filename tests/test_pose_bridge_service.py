@@ -179,7 +179,9 @@ class HostileServer:
                 return
         for raw in self.messages:
             yield raw
-            time.sleep(0.003)
+            # at the headset's pace (90 Hz): frames go out on a dropping (CONTROL) QoS, and a burst
+            # every 3 ms lost some on the way to the watcher on a loaded machine
+            time.sleep(0.011)
         while context.is_active() and not self.stop.wait(0.05):
             pass
 
