@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -13,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from node_tools import node_tool
 
 from bunny import keys
 from bunny.bus import Bus, RequestError
@@ -160,13 +160,7 @@ def test_under_a_backlog_a_stop_fits_the_service_managers_deadline_and_keeps_all
 
 
 def _reader() -> list[str]:
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if node is None or npm is None:
-        pytest.skip("node/npm not installed: the independent TypeScript reader (@mcap/core) cannot run")
-    if not (READER_DIR / "node_modules" / "@mcap" / "core").exists():
-        subprocess.run([npm, "ci", "--no-audit", "--no-fund", "--prefix", str(READER_DIR)],
-                       check=True, capture_output=True, timeout=300)
-    return [node, str(READER_DIR / "read.mjs")]
+    return node_tool(READER_DIR, "read.mjs", "@mcap/core", "the independent TypeScript reader (@mcap/core)")
 
 
 def test_an_independent_reader_opens_recorded_and_recovered_files(tmp_path: Path) -> None:

@@ -5,7 +5,6 @@ schema, calls every control and the test sees the request on the bus."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import threading
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from node_tools import node_tool
 
 from bunny import keys
 from bunny.bus import Bus
@@ -44,13 +44,8 @@ LAYOUT = Path(__file__).parent.parent / "deploy" / "foxglove" / "layout.json"
 
 @pytest.fixture(scope="module")
 def node_client() -> list[str]:
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if node is None or npm is None:
-        pytest.skip("node/npm not installed: the independent Foxglove client (@foxglove/ws-protocol) cannot run")
-    if not (CLIENT_DIR / "node_modules" / "@foxglove" / "ws-protocol").exists():
-        subprocess.run([npm, "ci", "--no-audit", "--no-fund", "--prefix", str(CLIENT_DIR)],
-                       check=True, capture_output=True, timeout=300)
-    return [node, str(CLIENT_DIR / "client.mjs")]
+    return node_tool(CLIENT_DIR, "client.mjs", "@foxglove/ws-protocol",
+                     "the independent Foxglove client (@foxglove/ws-protocol)")
 
 
 def run_client(cmd: list[str], port: int, plan: dict[str, Any], timeout_s: float = 60) -> dict[str, Any]:

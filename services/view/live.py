@@ -51,7 +51,6 @@ class Mailbox:
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[bytes, int]] = {}
         self._known: set[str] = set()
-        self.wake = threading.Event()
         self.replaced = 0  # messages a newer one replaced before the pump took them
         self.refused = 0  # messages of streams beyond max_keys
 
@@ -65,13 +64,11 @@ class Mailbox:
             if key in self._latest:
                 self.replaced += 1
             self._latest[key] = (payload, t_ns)
-        self.wake.set()
         return True
 
     def take(self) -> dict[str, tuple[bytes, int]]:
         with self._lock:
             out, self._latest = self._latest, {}
-            self.wake.clear()
         return out
 
 
