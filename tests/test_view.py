@@ -257,7 +257,7 @@ def test_garbage_stalled_and_greedy_viewers_cost_the_view_nothing_and_the_estop_
         _until_listening(port, 60, view)
         run_client(node_client, port, {"watch_s": 1.0})  # the view is up and has its channels
         rss0 = _rss_mb(view.pid)
-        for plan in ({"hostile": "stall", "watch_s": 12}, {"hostile": "stall", "watch_s": 12},
+        for plan in ({"hostile": "stall", "watch_s": 60}, {"hostile": "stall", "watch_s": 60},
                      {"hostile": "garbage", "watch_s": 2, "garbage_rounds": 50}):
             hostile.append(subprocess.Popen([*node_client, url, json.dumps(plan)], stdout=subprocess.DEVNULL,
                                             stderr=subprocess.DEVNULL, text=True))
@@ -279,6 +279,10 @@ def test_garbage_stalled_and_greedy_viewers_cost_the_view_nothing_and_the_estop_
         # and a well-behaved viewer still gets every channel
         after = run_client(node_client, port, {"watch_s": 2, "subscribe": ["/tf", "/camera/front"]})
         assert all(c["count"] > 0 for c in after["channels"] if c["topic"] in ("/tf", "/camera/front"))
+        # and it stops when asked, stalled viewers still connected
+        t0 = time.monotonic()
+        view.terminate()
+        assert view.wait(10) == 0 and time.monotonic() - t0 < 5, (tmp_path / "view.log").read_text()[-2000:]
     finally:
         stop.set()
         for p in hostile:

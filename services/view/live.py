@@ -233,5 +233,11 @@ class LiveView:
         log.info("control %s from viewer %s: %s", control.name, req.client_id, payload[:200].decode(errors="replace"))
         return jsonform.to_json(control.call(request))
 
-    def close(self) -> None:
-        self.server.stop()
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop serving. The SDK's stop waits for every client's closing handshake, which a viewer
+        that never reads never completes: it gets ``timeout_s``, then the process goes on exiting."""
+        stopper = threading.Thread(target=self.server.stop, name="view-stop", daemon=True)
+        stopper.start()
+        stopper.join(timeout_s)
+        if stopper.is_alive():
+            log.warning("viewers that do not read held the server's stop for %.1f s: leaving them", timeout_s)
