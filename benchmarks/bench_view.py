@@ -7,7 +7,8 @@
 - stalled: two clients subscribed to every channel that never read (their sockets paused).
 
 Prints per mode the end-to-end latency (hand and arm: frame received -> applied by robot-driver,
-p50 / p99), the poses applied, the view's CPU and what the reading client received.
+p50 / p99), the poses applied, the view's CPU, all the demo's CPU, and the viewers' own CPU (Node
+clients on the same 2 cores: Foxglove would run on the operator's computer).
 
     python benchmarks/bench_view.py --duration 20 --rounds 2
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import statistics
 import subprocess
@@ -48,10 +50,21 @@ def _clients(mode: str, port: int, stop: threading.Event, out: list[dict[str, An
     plans = [{"watch_s": 600}] if mode == "reading" else [{"hostile": "stall", "watch_s": 600}] * 2
     procs = [subprocess.Popen(["node", str(CLIENT), f"ws://127.0.0.1:{port}", json.dumps(p)],
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) for p in plans]
+    t0, cpu0 = time.monotonic(), sum(_cpu_s(p.pid) for p in procs)
     stop.wait()
+    cpu = sum(_cpu_s(p.pid) for p in procs) - cpu0
     for p in procs:
         p.terminate()
-    out.extend({"pid": p.pid} for p in procs)
+    out.append({"cpu_pct": 100 * cpu / max(time.monotonic() - t0, 1e-9)})
+
+
+def _cpu_s(pid: int) -> float:
+    """user + system seconds of a process (the viewer's own cost: it shares these 2 cores)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def run(mode: str, duration_s: float) -> dict[str, Any]:
@@ -72,7 +85,8 @@ def run(mode: str, duration_s: float) -> dict[str, Any]:
             "arm_p50": lat["arm"]["p50"], "arm_p99": lat["arm"]["p99"],
             "hand_applied": s["poses_applied"]["hand"]["applied_pct"],
             "arm_applied": s["poses_applied"]["arm"]["applied_pct"],
-            "view_cpu": s["cpu_percent"].get("view"), "all_cpu": sum(s["cpu_percent"].values())}
+            "view_cpu": s["cpu_percent"].get("view"), "all_cpu": sum(s["cpu_percent"].values()),
+            "viewer_cpu": clients[0]["cpu_pct"] if clients else None}
 
 
 def channel_table(duration_s: float, watch_s: float = 15.0) -> list[dict[str, Any]]:
@@ -87,7 +101,7 @@ def channel_table(duration_s: float, watch_s: float = 15.0) -> list[dict[str, An
                 if sock.connect_ex(("127.0.0.1", port)) == 0:
                     break
             time.sleep(0.2)
-        time.sleep(3.0)  # every stream once through the view
+        time.sleep(8.0)  # every stream learnt from the stats and advertised
         done = subprocess.run(["node", str(CLIENT), f"ws://127.0.0.1:{port}", json.dumps({"watch_s": watch_s})],
                               capture_output=True, text=True, timeout=watch_s + 60)
         got = json.loads(done.stdout.strip().splitlines()[-1])
@@ -115,7 +129,8 @@ def main() -> int:
     if args.json:
         print(json.dumps(rows))
         return 0
-    fields = ("hand_p50", "hand_p99", "arm_p50", "arm_p99", "hand_applied", "arm_applied", "view_cpu", "all_cpu")
+    fields = ("hand_p50", "hand_p99", "arm_p50", "arm_p99", "hand_applied", "arm_applied", "view_cpu", "all_cpu",
+              "viewer_cpu")
     print(f"{'mode':8} " + " ".join(f"{f:>12}" for f in fields) + "   (medians of rounds; ms, %, % of a core)")
     for m in modes:
         mine = [r for r in rows if r["mode"] == m]

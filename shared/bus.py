@@ -322,6 +322,12 @@ class Bus:
         self._handles.append(sub)
         return sub
 
+    def unsubscribe(self, sub: zenoh.Subscriber[None]) -> None:
+        """Undeclare one subscription before the bus closes (a consumer that follows its readers)."""
+        if sub in self._handles:
+            self._handles.remove(sub)
+            sub.undeclare()
+
     def _subscribe(self, key: str, cls: type[M] | None,
                    callback: Callable[[Received[M]], None]) -> zenoh.Subscriber[None]:
         def on_sample(sample: zenoh.Sample) -> None:

@@ -33,7 +33,7 @@ from bunny.messages import (
 from bunny.service import ConfigError, ServiceThread, load_config
 from bunny_services.recorder.config import RecorderConfig
 from bunny_services.recorder.service import Recorder
-from bunny_services.tools.loadgen import Stream, nominal_streams, publish_mix
+from bunny_services.tools.loadgen import Stream, nominal_streams, publish_mix, stats_of
 from bunny_services.tools.testing import InProcessRouter
 from bunny_services.view.config import ViewConfig
 from bunny_services.view.service import View
@@ -60,9 +60,10 @@ def scene_streams() -> list[Stream]:
     def stats(s: int, now: int) -> ServiceStats:
         return ServiceStats(service="robot-driver", instance="sim", stamp_ns=now, uptime_s=s, state="running",
                             gauges={"clamped/left/arm/speed": float(s // 2), "estopped": 0.0})
-    return [*nominal_streams(),
-            Stream(keys.RECORDER_STATUS, 2.0, lambda s, now: EpisodeStatus(state="recording", elapsed_s=s / 2)),
-            Stream(keys.STATS(service="robot-driver", instance="sim"), 2.0, stats)]
+    streams = [*nominal_streams(),
+               Stream(keys.RECORDER_STATUS, 2.0, lambda s, now: EpisodeStatus(state="recording", elapsed_s=s / 2)),
+               Stream(keys.STATS(service="robot-driver", instance="sim"), 2.0, stats)]
+    return [*streams, stats_of(streams)]  # the view learns the streams from the stats, as from services
 
 
 @pytest.fixture()
@@ -115,6 +116,35 @@ def test_a_foxglove_client_decodes_every_channel_and_every_entity_is_on_a_frame_
         wanted = set(cfg.get("topics", {})) | {p["value"].split(".")[0] for p in cfg.get("paths", [])}
         wanted |= {cfg["topicPath"].split(".")[0]} if "topicPath" in cfg else set()
         assert wanted <= set(channels), wanted - set(channels)
+
+
+def _until(check: Any, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not check() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return bool(check())
+
+
+def test_the_view_takes_from_the_bus_only_the_streams_a_viewer_watches(
+        view: View, traffic: Bus, node_client: list[str]) -> None:
+    live = view.live
+    state = keys.JOINT_STATE(side="left").key
+    # it learns every stream from the stats, takes each a moment to advertise its channels, lets go
+    assert _until(lambda: live.streams_of("/tf") and not live.feeding, 15), live.feeding
+    received = live.counters.get(f"received/{state}")
+    time.sleep(1.0)
+    assert live.counters.get(f"received/{state}") == received  # nobody watches: the pipeline sends it nothing
+    # a viewer of /tf: the view takes the streams /tf comes from, and nothing else
+    watcher = subprocess.Popen([*node_client, f"ws://127.0.0.1:{live.port}", json.dumps(
+        {"watch_s": 4, "subscribe": ["/tf"]})], stdout=subprocess.PIPE, text=True)
+    tf_streams = live.streams_of("/tf")
+    assert state in tf_streams and keys.CAMERA(name="front").key not in tf_streams
+    assert _until(lambda: live.feeding == tf_streams, 10), (live.feeding, tf_streams)
+    out, _ = watcher.communicate(timeout=60)
+    tf = next(c for c in json.loads(out.strip().splitlines()[-1])["channels"] if c["topic"] == "/tf")
+    assert tf["count"] > 20 and tf["errors"] == 0, tf
+    # it left: the view lets go
+    assert _until(lambda: not live.feeding, 10), live.feeding
 
 
 def test_the_layouts_buttons_call_the_views_controls_with_requests_they_accept(view: View) -> None:
@@ -248,7 +278,8 @@ def test_garbage_stalled_and_greedy_viewers_cost_the_view_nothing_and_the_estop_
     bus = router.client("publisher")
     big = bytes(np.random.default_rng(0).integers(0, 256, 128 * 1024, dtype=np.uint8))  # 128 KiB frames, 60/s
     stop = threading.Event()
-    pub = threading.Thread(target=publish_mix, args=(bus, [*nominal_streams(jpeg=big), *scene_streams()[-2:]]),
+    mix = [*nominal_streams(jpeg=big), *scene_streams()[-3:-1]]
+    pub = threading.Thread(target=publish_mix, args=(bus, [*mix, stats_of(mix)]),
                            kwargs=dict(scale=1.0, duration_s=120, stop=stop, qos=None), daemon=True)
     pub.start()
     hostile: list[subprocess.Popen[str]] = []

@@ -32,8 +32,10 @@ from bunny.messages import (
     JointState,
     Message,
     SceneState,
+    ServiceStats,
     TactileFrame,
 )
+from bunny.stat_names import BusCounter, per_key
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,15 @@ def nominal_streams(cameras: bool = True, jpeg: bytes | None = None) -> list[Str
             streams.append(Stream(keys.CAMERA(name=name), 30.0, lambda s, now, name=name: CameraFrame(
                 camera=name, stamp_ns=now, seq=s, encoding="jpeg", width_px=320, height_px=240, data=data)))
     return streams
+
+
+def stats_of(streams: list[Stream], service: str = "loadgen", instance: str = "load") -> Stream:
+    """The mix's own stats (1 Hz), counting what it sends per key as every service's do: how a
+    reader of the stats (the live view) learns which streams exist."""
+    def make(s: int, now: int) -> ServiceStats:
+        return ServiceStats(service=service, instance=instance, stamp_ns=now, uptime_s=float(s), state="running",
+                            counters={per_key(BusCounter.SENT, st.key): int(s * st.rate_hz) for st in streams})
+    return Stream(keys.STATS(service=service, instance=instance), 1.0, make)
 
 
 def sequence_of(msg: Message) -> int:

@@ -3,11 +3,15 @@ it (:mod:`bunny.foxglove`, :mod:`bunny.jsonform`), onto the Foxglove WebSocket s
 operator controls as the protocol's services. No bus here: the wiring feeds ``submit`` and gives
 each control the call that makes its request.
 
+Why the pipeline does not pay for a view nobody watches: the view takes a stream from the bus only
+while a viewer subscribes to one of its channels. It learns which streams exist from the services'
+stats (each counts what it sends, ``sent/<key>``: :meth:`LiveView.discover`), takes each new
+stream's first message to advertise its channels, and lets go of it again.
+
 Why the control path never waits for a viewer: bus callbacks only put the payload, undecoded, into
 a mailbox that keeps the latest per stream (a dict: O(1), bounded in streams); one pump thread
-decodes and converts at most ``rate_hz`` messages a second per stream, and only for streams someone
-subscribed to (each stream's first message is decoded once, to advertise its channels); the SDK
-queues at most ``backlog`` messages per client and drops a slow client's oldest.
+decodes and converts at most ``rate_hz`` messages a second per stream; the SDK queues at most
+``backlog`` messages per client and drops a slow client's oldest.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import foxglove
 from foxglove.websocket import (
@@ -102,6 +106,14 @@ class _Listener(ServerListener):
             self.subscriptions = max(0, self.subscriptions - 1)
 
 
+class Feed(Protocol):
+    """How the view takes one stream from the bus and lets it go (the wiring's subscriptions)."""
+
+    def open(self, key: str) -> object: ...
+
+    def close(self, handle: object) -> None: ...
+
+
 @dataclass
 class ViewSettings:
     host: str = "127.0.0.1"
@@ -112,13 +124,14 @@ class ViewSettings:
     tls_cert: bytes | None = None
     tls_key: bytes | None = None
     name: str = "bunny"
+    discover_s: float = 2.0  # a new stream is taken this long to learn the channels it gives
 
 
 class LiveView:
     """The WebSocket server, its channels and services, and the pump that feeds them."""
 
     def __init__(self, settings: ViewSettings, counters: Counters, robot: Robot | None = None,
-                 controls: list[Control] | None = None) -> None:
+                 controls: list[Control] | None = None, feed: Feed | None = None) -> None:
         self.settings = settings
         self.counters = counters
         self.mailbox = Mailbox(settings.max_streams)
@@ -136,11 +149,28 @@ class LiveView:
             message_backlog_size=settings.backlog_messages, tls_cert=settings.tls_cert, tls_key=settings.tls_key)
         self.port = self.server.port
         self.convert_s = 0.0  # pump time spent converting and logging (the view's own cost)
+        self.feed = feed  # None: the wiring submits every stream itself
+        self._discovered: set[str] = set()  # streams that exist (advertised or about to be)
+        # of those, the ones still taken to learn their channels: key -> until when (None: no message yet)
+        self._pending: dict[str, float | None] = {}
+        self._feeds: dict[str, object] = {}  # key -> its open subscription
+        self._discover_lock = threading.Lock()
 
     # -- bus side (any thread; never blocks)
     def submit(self, key: str, payload: bytes, t_ns: int) -> None:
         if not self.mailbox.put(key, payload, t_ns):
             self.counters.inc("dropped/streams")
+
+    def discover(self, key: str) -> None:
+        """A stream exists (a service said it sends it): taken until its channels are advertised."""
+        with self._discover_lock:
+            if key in self._discovered:
+                return
+            if len(self._discovered) >= self.settings.max_streams:
+                self.counters.inc("dropped/streams")
+                return
+            self._discovered.add(key)
+            self._pending[key] = None
 
     def observe_stats(self, stats: ServiceStats, t_ns: int) -> None:
         """Every stats report (the arms' colours need each, not the latest)."""
@@ -158,6 +188,7 @@ class LiveView:
     def pump(self) -> int:
         """Convert and send the latest message of every stream; returns how many were sent."""
         t0 = time.perf_counter()
+        self._follow_viewers()
         sent = 0
         for key, (payload, t_ns) in self.mailbox.take().items():
             try:
@@ -170,12 +201,42 @@ class LiveView:
         self.convert_s += time.perf_counter() - t0
         return sent
 
+    def _follow_viewers(self) -> None:
+        """Take from the bus exactly the streams whose channels someone watches, and the new ones."""
+        if self.feed is None:
+            return
+        now = time.monotonic()
+        with self._discover_lock:
+            for key in [k for k, until in self._pending.items() if until is not None and until < now]:
+                del self._pending[key]
+            wanted = set(self._pending) | {key for key in self._discovered & self._derived.keys()
+                                           if self._watched(key, self._channels["/" + key])}
+        for key in wanted - self._feeds.keys():
+            try:
+                self._feeds[key] = self.feed.open(key)
+                self.counters.inc("feed/open")
+            except Exception:  # the bus refused (closing, access control): try again next tick
+                self.counters.inc("errors/feed")
+                log.warning("cannot take %s from the bus", key, exc_info=self.counters.get("errors/feed") == 1)
+        for key in self._feeds.keys() - wanted:
+            self.feed.close(self._feeds.pop(key))
+            self.counters.inc("feed/close")
+
+    def streams_of(self, topic: str) -> set[str]:
+        """The streams a channel's messages come from."""
+        return {key for key, topics in self._derived.items() if topic in topics or topic == "/" + key}
+
+    @property
+    def feeding(self) -> set[str]:
+        """The streams taken from the bus now."""
+        return set(self._feeds)
+
     def _send(self, key: str, payload: bytes, t_ns: int) -> int:
         topic = "/" + key
         json_channel = self._channels.get(topic)
-        if json_channel is not None and not self._watched(key, json_channel):
+        if json_channel is not None and not self._watched(key, json_channel) and not self._learning(key):
             self.counters.inc("skipped/no_viewer")
-            return 0  # nobody looks: not even decoded (the first one advertised the channels)
+            return 0  # nobody looks: not even decoded (its first ones advertised the channels)
         msg: Message = decode(payload)
         if json_channel is None:
             cls = type(msg)
@@ -189,6 +250,9 @@ class LiveView:
             json_channel.log(jsonform.to_json(msg), log_time=t_ns)
             sent += 1
         topics = self._derived.setdefault(key, set())
+        with self._discover_lock:
+            if self._pending.get(key, 0.0) is None:  # its first message: a few more show what it derives
+                self._pending[key] = time.monotonic() + self.settings.discover_s
         for viz in self.converter.convert(key, msg, t_ns):
             channel = self._channels.get(viz.topic)
             if channel is None:
@@ -202,6 +266,10 @@ class LiveView:
                 sent += 1
         self.counters.inc("sent", sent)
         return sent
+
+    def _learning(self, key: str) -> bool:
+        with self._discover_lock:
+            return key in self._pending
 
     def _watched(self, key: str, json_channel: foxglove.Channel) -> bool:
         return json_channel.has_sinks() or any(self._channels[t].has_sinks() for t in self._derived.get(key, ()))

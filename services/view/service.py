@@ -7,13 +7,15 @@ import argparse
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import zenoh
 from pydantic import BaseModel, Field
 
 from bunny import keys
-from bunny.bus import RequestError
+from bunny.bus import Bus, Received, RequestError
 from bunny.messages import (
     ArmInitRequest,
     CalibrateRequest,
@@ -25,9 +27,11 @@ from bunny.messages import (
     EpisodeStatus,
     Message,
     ReleaseRequest,
+    ServiceStats,
 )
 from bunny.robots.robotfile import load_robot
 from bunny.service import Service, main
+from bunny.stat_names import BusCounter, per_key
 from bunny_services.view.config import ViewConfig, is_loopback
 from bunny_services.view.live import Control, LiveView, ViewSettings
 
@@ -62,16 +66,27 @@ class View(Service[ViewConfig]):
         self.live = LiveView(ViewSettings(host=c.host, port=c.port, rate_hz=c.rate_hz, max_streams=c.max_streams,
                                           backlog_messages=c.backlog_messages, tls_cert=cert, tls_key=key,
                                           name=f"bunny/{c.instance}"),
-                             self.counters, robot=load_robot(c.robot), controls=self._controls() if c.controls else [])
+                             self.counters, robot=load_robot(c.robot), controls=self._controls() if c.controls else [],
+                             feed=_BusFeed(self.bus, lambda key, payload, t_ns: self.live.submit(key, payload, t_ns)))
+        self.shown = [zenoh.KeyExpr(k) for k in c.key_exprs]
+        self._sent_keys: set[str] = set()  # every `sent/<key>` counter seen in a stats report
         if not is_loopback(c.host):
             self.log.warning("the view is exposed on %s:%d (%s): anyone who reaches it sees every stream and may "
                              "call the operator controls", c.host, self.live.port, "wss" if cert else "ws, unencrypted")
-        for key_expr in c.key_exprs:
-            self.bus.subscribe_payloads(key_expr, self.live.submit)
-        self.bus.subscribe_payloads(keys.ALL_STATS.key, self.live.submit)  # the health channels
-        self.bus.subscribe(keys.ALL_STATS, lambda r: self.live.observe_stats(r.msg, r.received_ns))
+        self.bus.subscribe_payloads(keys.ALL_STATS.key, self.live.submit)  # the health channels, always
+        self.bus.subscribe(keys.ALL_STATS, self._on_stats)
         self.log.info("live view on %s://%s:%d (Foxglove: open a WebSocket connection)",
                       "wss" if cert else "ws", c.host, self.live.port)
+
+    def _on_stats(self, r: Received[ServiceStats]) -> None:
+        """Colours from every report; and the streams its service sends, which the view may show."""
+        self.live.observe_stats(r.msg, r.received_ns)
+        for name in r.msg.counters:
+            if name.startswith(SENT) and name not in self._sent_keys:
+                self._sent_keys.add(name)
+                key = name[len(SENT):]
+                if any(zenoh.KeyExpr(key).intersects(shown) for shown in self.shown):
+                    self.live.discover(key)
 
     def run(self, stop: threading.Event) -> None:
         self.live.run(stop)
@@ -81,6 +96,7 @@ class View(Service[ViewConfig]):
         if live is None:
             return {}
         return {"port": float(live.port), "subscriptions": float(live.listener.subscriptions),
+                "streams_taken": float(len(live.feeding)),
                 "streams_replaced": float(live.mailbox.replaced), "pump_s": round(live.convert_s, 3)}
 
     def close(self) -> None:
@@ -124,6 +140,22 @@ class View(Service[ViewConfig]):
         self.estop_pub.put(EmergencyStop(stamp_ns=time.time_ns(), reason=call.reason))
         self.log.warning("emergency stop from the view: %s", call.reason)
         return self._ask(keys.ESTOP_RPC, EmergencyStopRequest(reason=call.reason))
+
+
+class _BusFeed:
+    """The live view's subscriptions: one per stream it takes."""
+
+    def __init__(self, bus: Bus, callback: Callable[[str, bytes, int], None]) -> None:
+        self.bus, self.callback = bus, callback
+
+    def open(self, key: str) -> object:
+        return self.bus.subscribe_payloads(key, self.callback)
+
+    def close(self, handle: object) -> None:
+        self.bus.unsubscribe(handle)  # type: ignore[arg-type]
+
+
+SENT = per_key(BusCounter.SENT, "")
 
 
 def cli(argv: list[str] | None = None) -> int:
