@@ -469,6 +469,8 @@ def test_bunny_eval_runs_a_policy_through_the_pipeline_on_a_seed_and_judges_it(t
     assert out.returncode == 0, out.stderr[-3000:]
     (trial,) = json.loads(out.stdout)["trials"]
     assert trial["system"] == "policy" and trial["seed"] == 3 and not trial["success"]  # Reach lifts nothing
+    p50, p99 = trial["inference_ms"]  # policy-runner's inference time, reported with the trial
+    assert 0 < p50 <= p99 < 1000
     ep = read_episode(Path(trial["recording"]), keys={keys.POLICY_TARGET(side="left").key, keys.CONTROL_SOURCE.key})
     assert len(ep.streams[keys.POLICY_TARGET(side="left").key].messages) > 20  # it drove
     assert {m["source"] for m in ep.streams[keys.CONTROL_SOURCE.key].messages} >= {"policy"}

@@ -99,6 +99,8 @@ class TrialResult:
     min_sphere_m: float
     steps: list[tuple[str, float]] = field(default_factory=list)
     recording: str = ""
+    #: the policy system: policy-runner's inference time, p50 and p99 over its last 512 inferences
+    inference_ms: tuple[float, float] | None = None
 
 
 class _Trace:
@@ -292,10 +294,14 @@ class Pipeline:
         clamped, holds, backoffs = (int(n) for n in self.trace.safety_counts() - counts0)
         with self.trace.lock:
             q = {s: list(v) for s, v in self.trace.q.items()}
+            runner = self.trace.stats.get("policy-runner")
+        inference_ms = None
+        if runner is not None and "inference_ms_p50" in runner.gauges:
+            inference_ms = (runner.gauges["inference_ms_p50"], runner.gauges["inference_ms_p99"])
         row = episode_row(Path(status.path))
         return TrialResult(task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len,
                            row.delta_qpos_rad, clamped, holds, backoffs, min_clearance_m(q, robot=self.robot),
-                           list(op.step_log), status.path)
+                           list(op.step_log), status.path, inference_ms)
 
 
 @functools.cache
@@ -348,8 +354,14 @@ def table(results: list[TrialResult]) -> list[dict[str, Any]]:
             "backoffs": int(sum(r.backoffs for r in rs)),
             "min_sphere_mm": float(min(r.min_sphere_m for r in rs) * 1e3),
             "seeds": [r.seed for r in rs],
+            "inference_ms_p50": _median_of([r.inference_ms[0] for r in rs if r.inference_ms]),
+            "inference_ms_p99": max((r.inference_ms[1] for r in rs if r.inference_ms), default=None),
         })
     return rows
+
+
+def _median_of(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
 
 
 def render(rows: list[dict[str, Any]]) -> str:
@@ -365,6 +377,9 @@ def render(rows: list[dict[str, Any]]) -> str:
                        f"{r['min_sphere_mm']:>14.1f}")
         seeds = sorted({s for r in rows if r["system"] == system for s in r["seeds"]})
         out.append(f"  seeds: {seeds}")
+        for r in (r for r in rows if r["system"] == system and r["inference_ms_p50"] is not None):
+            out.append(f"  {r['task']}: inference p50 {r['inference_ms_p50']:.1f} ms (median of trials), "
+                       f"p99 {r['inference_ms_p99']:.1f} ms (worst trial)")
     return "\n".join(out)
 
 
