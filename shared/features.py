@@ -50,6 +50,21 @@ def environment_names(objects: Sequence[str]) -> list[str]:
     return [f"{o}/{f}" for o in objects for f in POSE_FIELDS]
 
 
+def environment_columns(names: Sequence[str]) -> tuple[list[str], list[int]]:
+    """The objects an environment feature's ``names`` (``<object>/<field>``, fields of POSE_FIELDS,
+    all seven or some: positions only, say) hold, and each name's column in
+    ``environment_values(scene, objects)``. Raises ValueError naming a field that is not one."""
+    objects = list(dict.fromkeys(n.rsplit("/", 1)[0] for n in names))
+    columns = []
+    for n in names:
+        obj, _, f = n.rpartition("/")
+        if f not in POSE_FIELDS:
+            raise ValueError(f"{n!r}: an environment name is <object>/<field>, the field one of "
+                             f"{', '.join(POSE_FIELDS)}")
+        columns.append(len(POSE_FIELDS) * objects.index(obj) + POSE_FIELDS.index(f))
+    return objects, columns
+
+
 def environment_values(scene: SceneState, objects: Sequence[str]) -> np.ndarray:
     """Each object's position and orientation (w >= 0) in ``objects``' order."""
     poses = {b.name: b.T_world_body for b in scene.bodies}

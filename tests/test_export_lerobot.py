@@ -175,6 +175,22 @@ def test_touch_in_the_state_for_policies_that_read_only_the_state(episodes: list
         export_lerobot(episodes, tmp_path / "none", fps=10, images=False, tactile=False, state_with_tactile=True)
 
 
+def test_objects_by_position_only_for_a_policy_that_should_not_see_a_round_toys_turn(
+        episodes: list[Path], dataset: Path, tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "xyz"
+    export_lerobot(episodes, root, fps=10, images=False, object_fields=("x", "y", "z"))
+    f = json.loads((root / "meta/info.json").read_text())["features"]["observation.environment_state"]
+    assert f["names"] == ["toy/x", "toy/y", "toy/z"] and f["shape"] == [3]
+    env = np.array(pq.read_table(root / "data/chunk-000/file-000.parquet").to_pydict()["observation.environment_state"])
+    full = np.array(pq.read_table(dataset / "data/chunk-000/file-000.parquet").to_pydict()[
+        "observation.environment_state"])
+    np.testing.assert_array_equal(env, full[:, :3])
+    with pytest.raises(ExportError, match="yaw is not one of x, y, z, qw"):
+        export_lerobot(episodes, tmp_path / "bad", fps=10, images=False, object_fields=("x", "yaw"))
+
+
 def test_odd_image_sizes_and_fractional_fps_are_refused_with_the_fix(episodes: list[Path], tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="positive whole number"):
         export_lerobot(episodes, tmp_path / "a", fps=7.5)  # type: ignore[arg-type]

@@ -22,7 +22,7 @@ from recorded import LEROBOT_PYTHON, record, toy_pose
 
 from bunny import keys
 from bunny.bus import CONTROL, Received
-from bunny.features import ACTION, STATE
+from bunny.features import ACTION, ENVIRONMENT, STATE
 from bunny.messages import (
     ArmJointCommand,
     BodyPose,
@@ -162,6 +162,18 @@ def test_features_are_matched_to_the_robot_by_name_and_a_mismatch_names_what_the
     latest.tactile["left"] = TactileFrame(side="left", stamp_ns=1, seq=0, fsr_counts=np.arange(30, dtype=np.uint16))
     obs = m.observation(latest)[STATE]
     assert m.missing(latest) is None and obs.shape == (36,) and list(obs[-2:]) == [0.0, 5.0]
+    # the objects by position only (bunny export --object-fields x,y,z): those columns of their poses
+    seen = Reach()
+    seen.inputs = {**seen.inputs, ENVIRONMENT: Feature(ENVIRONMENT, (4,), ("toy/x", "toy/y", "toy/z", "bin/x"))}
+    m = ObservationMap.build(seen, ROBOT)
+    T_toy, T_bin = np.eye(4), np.eye(4)
+    T_toy[:3, 3], T_bin[:3, 3] = (0.6, -0.25, 0.05), (0.5, 0.0, 0.0)
+    latest.scene = SceneState(stamp_ns=1, seq=0, sim_time_s=0.0, bodies=[BodyPose(name="toy", T_world_body=T_toy),
+                                                                     BodyPose(name="bin", T_world_body=T_bin)])
+    assert m.observation(latest)[ENVIRONMENT] == pytest.approx([0.6, -0.25, 0.05, 0.5])
+    seen.inputs = {ENVIRONMENT: Feature(ENVIRONMENT, (1,), ("toy/yaw",))}
+    with pytest.raises(PolicyError, match="'toy/yaw': an environment name is <object>/<field>"):
+        ObservationMap.build(seen, ROBOT)
     half = Reach()
     half.action = Feature(ACTION, (3,), ("left/joint1", "left/joint2", "left/joint3"))
     with pytest.raises(PolicyError, match="drives part of the left side only: it lacks left/joint4"):

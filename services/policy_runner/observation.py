@@ -58,6 +58,7 @@ class ObservationMap:
     state: list[tuple[Side, str, int]] | None = None  # (side, "arm" | "hand" | "tactile", index)
     tactile: list[tuple[Side, int]] | None = None
     objects: list[str] | None = None
+    object_columns: list[int] = field(default_factory=list)  # the feature's columns of the objects' poses
     cameras: dict[str, tuple[str, tuple[int, int]]] = field(default_factory=dict)  # key -> (camera, (H, W))
     action_index: dict[Side, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # arm, hand columns
 
@@ -85,11 +86,10 @@ class ObservationMap:
             elif key == F.ENVIRONMENT:
                 if feature.names is None:
                     raise PolicyError(f"the policy's {key} has no names: which objects it holds is unknown")
-                objects = list(dict.fromkeys(n.rsplit("/", 1)[0] for n in feature.names))
-                if list(feature.names) != F.environment_names(objects):
-                    raise PolicyError(f"the policy's {key} names must be <object>/{', '.join(F.POSE_FIELDS)} per "
-                                      f"object, got {', '.join(feature.names[:7])} ...")
-                m.objects = objects
+                try:
+                    m.objects, m.object_columns = F.environment_columns(feature.names)
+                except ValueError as exc:
+                    raise PolicyError(f"the policy's {key}: {exc}") from None
             elif key.startswith(F.IMAGE_PREFIX):
                 shape = feature.shape
                 hw = shape[:2] if shape[-1] == 3 else shape[1:]  # HWC, or CHW as LeRobot declares images
@@ -138,7 +138,8 @@ class ObservationMap:
         if self.tactile is not None:
             obs[F.TACTILE] = np.array([latest.tactile[s].fsr_counts[i] for s, i in self.tactile], np.float32)
         if self.objects is not None and latest.scene is not None:
-            obs[F.ENVIRONMENT] = F.environment_values(latest.scene, self.objects).astype(np.float32)
+            obs[F.ENVIRONMENT] = F.environment_values(latest.scene, self.objects)[self.object_columns].astype(
+                np.float32)
         for key, (camera, (h, w)) in self.cameras.items():
             obs[key] = F.rgb(latest.cameras[camera].data, (w, h))
         return obs

@@ -198,6 +198,9 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--tactile-in-state", action="store_true",
                    help="lerobot: also append the touch sensors to observation.state (ACT and Diffusion Policy read "
                         "only the state and images)")
+    p.add_argument("--object-fields", metavar="FIELDS",
+                   help="lerobot: the sim's objects in observation.environment_state by these of x,y,z,qw,qx,qy,qz "
+                        "only (e.g. x,y,z: positions; default all seven)")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
     p.add_argument("--max-gap-s", type=float, default=MAX_GAP_S,
                    help="the longest hole in a stream filled by interpolation; an episode with a longer one is "
@@ -209,15 +212,16 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
     size = tuple(int(v) for v in args.image_size.lower().split("x")) if args.image_size else None
     common = dict(images=not args.no_images, image_size=size, tactile=not args.no_tactile, overwrite=args.overwrite,
                   only_success=args.only_success, max_gap_s=args.max_gap_s)
+    fields = [f.strip() for f in args.object_fields.split(",")] if args.object_fields else None
     try:
         robot = load_robot(args.robot) if args.robot else None
         if args.format == "lerobot":
             if args.rate_hz != int(args.rate_hz):
                 raise ExportError(f"--fps must be a whole number for LeRobot, not {args.rate_hz:g}")
             rep = export_lerobot(args.files, args.out, fps=int(args.rate_hz), robot=robot,
-                                 state_with_tactile=args.tactile_in_state, **common)
-        elif args.tactile_in_state:
-            raise ExportError("--tactile-in-state is for --format lerobot (zarr keeps tactile as its own array)")
+                                 state_with_tactile=args.tactile_in_state, object_fields=fields, **common)
+        elif args.tactile_in_state or fields is not None:
+            raise ExportError("--tactile-in-state and --object-fields are for --format lerobot")
         else:
             rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, robot=robot, **common)
     except (ExportError, RobotFileError, OSError) as exc:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from pathlib import Path
@@ -263,12 +264,24 @@ def tactile_in_state(a: Aligned) -> Aligned:
                    state_names=[*a.state_names, *a.tactile_sites])
 
 
+def with_object_fields(a: Aligned, fields: Sequence[str]) -> Aligned:
+    """``observation.environment_state`` cut to ``fields`` of each object (``x, y, z``: positions
+    only, for objects whose turn about the vertical does not matter to the task, as the round toy's)."""
+    if a.environment is None:
+        raise ExportError("--object-fields: the episode has no scene state (not recorded in simulation)")
+    if bad := [f for f in fields if f not in F.POSE_FIELDS]:
+        raise ExportError(f"--object-fields: {', '.join(bad)} is not one of {', '.join(F.POSE_FIELDS)}")
+    keep = [i for i, n in enumerate(a.environment_names) if n.rpartition("/")[2] in fields]
+    return replace(a, environment=a.environment[:, keep], environment_names=[a.environment_names[i] for i in keep])
+
+
 def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bool = True,
                    image_size: tuple[int, int] | None = None, tactile: bool = True, overwrite: bool = False,
                    only_success: bool = False, robot: Robot | None = None, max_gap_s: float = MAX_GAP_S,
-                   codec: str = VIDEO_CODEC, state_with_tactile: bool = False) -> ExportReport:
+                   codec: str = VIDEO_CODEC, state_with_tactile: bool = False,
+                   object_fields: Sequence[str] | None = None) -> ExportReport:
     """Write ``paths`` as one LeRobotDataset at ``output`` (its ``root``); one episode at a time in memory.
-    ``state_with_tactile``: :func:`tactile_in_state`."""
+    ``state_with_tactile``: :func:`tactile_in_state`; ``object_fields``: :func:`with_object_fields`."""
     from bunny_services.tools.episodes.export import recorded_robot
 
     if int(fps) != fps or fps <= 0:
@@ -286,6 +299,8 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
                                       image_size=image_size, tactile=tactile, robot=robot, max_gap_s=max_gap_s):
             if state_with_tactile:
                 a = tactile_in_state(a)
+            if object_fields is not None:
+                a = with_object_fields(a, object_fields)
             if first is None:
                 first = ep
                 writer.declare(a, robot if robot is not None else recorded_robot(ep))
