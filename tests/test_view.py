@@ -87,12 +87,14 @@ def traffic(router: InProcessRouter) -> Iterator[Bus]:
 # ----------------------------------------------------------------------------- channels
 def test_a_foxglove_client_decodes_every_channel_and_every_entity_is_on_a_frame_that_tf_gives(
         view: View, traffic: Bus, node_client: list[str]) -> None:
-    time.sleep(1.0)  # every stream once through the view, so its channels are advertised
-    got = run_client(node_client, view.live.port, {"watch_s": 3})
-    channels = {c["topic"]: c for c in got["channels"]}
     derived = ["/tf", "/scene/robot", "/scene/collision_spheres", "/scene/tactile", "/scene/operator_hands",
                "/scene/objects", "/camera/front", "/camera/top"]
     json_topics = ["/" + s.key for s in scene_streams()]
+    # every stream learnt from the stats and once through the view, so its channels are advertised
+    assert _until(lambda: set(derived + json_topics) <= view.live.topics, 20), \
+        set(derived + json_topics) - view.live.topics
+    got = run_client(node_client, view.live.port, {"watch_s": 3})
+    channels = {c["topic"]: c for c in got["channels"]}
     for topic in derived + json_topics:
         assert topic in channels, f"{topic} not advertised: {sorted(channels)}"
         c = channels[topic]
@@ -159,6 +161,7 @@ def test_the_layouts_buttons_call_the_views_controls_with_requests_they_accept(v
 def test_the_arm_turns_red_after_a_clamp_and_the_objects_stand_on_the_table(
         view: View, traffic: Bus, node_client: list[str]) -> None:
     time.sleep(2.0)  # the clamp gauge has grown once (after 1 s): the left arm is red from then on
+    assert _until(lambda: {"/scene/robot", "/scene/objects"} <= view.live.topics, 20), view.live.topics
     got = run_client(node_client, view.live.port, {"watch_s": 3, "keep_last": True,
                                                    "subscribe": ["/scene/robot", "/scene/objects"]})
     channels = {c["topic"]: c for c in got["channels"]}

@@ -222,6 +222,11 @@ class LiveView:
             self.feed.close(self._feeds.pop(key))
             self.counters.inc("feed/close")
 
+    @property
+    def topics(self) -> set[str]:
+        """Every channel advertised so far."""
+        return set(self._channels)
+
     def streams_of(self, topic: str) -> set[str]:
         """The streams a channel's messages come from."""
         return {key for key, topics in self._derived.items() if topic in topics or topic == "/" + key}
