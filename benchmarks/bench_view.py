@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
 import statistics
 import subprocess
@@ -26,6 +25,8 @@ import threading
 import time
 from pathlib import Path
 from typing import Any
+
+from bunny_services.tools.demo import cpu_s  # the demo's own measure of a process's CPU
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT = ROOT / "tests" / "foxglove_client" / "client.mjs"
@@ -50,21 +51,13 @@ def _clients(mode: str, port: int, stop: threading.Event, out: list[dict[str, An
     plans = [{"watch_s": 600}] if mode == "reading" else [{"hostile": "stall", "watch_s": 600}] * 2
     procs = [subprocess.Popen(["node", str(CLIENT), f"ws://127.0.0.1:{port}", json.dumps(p)],
                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) for p in plans]
-    t0, cpu0 = time.monotonic(), sum(_cpu_s(p.pid) for p in procs)
+    t0, cpu0 = time.monotonic(), sum(cpu_s(p.pid) for p in procs)
     stop.wait()
-    cpu = sum(_cpu_s(p.pid) for p in procs) - cpu0
+    cpu = sum(cpu_s(p.pid) for p in procs) - cpu0
     for p in procs:
         p.terminate()
     out.append({"cpu_pct": 100 * cpu / max(time.monotonic() - t0, 1e-9)})
 
-
-def _cpu_s(pid: int) -> float:
-    """user + system seconds of a process (the viewer's own cost: it shares these 2 cores)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def run(mode: str, duration_s: float) -> dict[str, Any]:

@@ -163,7 +163,7 @@ def _glove_boards(tmp: Path) -> tuple[list[ProcessSpec], list[str]]:
     return specs, sets
 
 
-def _cpu_s(pid: int | None) -> float:
+def cpu_s(pid: int | None) -> float:
     """User + system CPU seconds of a process so far (Linux /proc)."""
     if pid is None:
         return 0.0
@@ -256,7 +256,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
                                  EpisodeRequest(action="start", task=f"demo-{script}", operator="visionpro-sim"),
                                  timeout_s=5)
             say(f"recording {status.path}; operator script '{script}' for {duration_s:g} s ...")
-            cpu0 = {name: _cpu_s(pid) for name, pid in sup.pids().items()}
+            cpu0 = {name: cpu_s(pid) for name, pid in sup.pids().items()}
             trace.start_window()  # latencies of the timed window only (not of start-up or a solver build)
             t0, window_start_ns = time.monotonic(), time.time_ns()
             while time.monotonic() - t0 < duration_s:
@@ -267,7 +267,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
                     print(f"\r  {time.monotonic() - t0:5.1f} s  {n} messages", end="", flush=True)
             elapsed, window_end_ns = time.monotonic() - t0, time.time_ns()
             say("")
-            cpu = {name: round(100 * (_cpu_s(pid) - cpu0.get(name, 0.0)) / elapsed, 1)
+            cpu = {name: round(100 * (cpu_s(pid) - cpu0.get(name, 0.0)) / elapsed, 1)
                    for name, pid in sup.pids().items()}
             summary["scheduling"] = {name: process_scheduling(pid) for name, pid in sup.pids().items() if pid}
             final: EpisodeStatus | None = None
