@@ -58,10 +58,11 @@ def rot_z4(angle: float) -> np.ndarray:
 
 
 def record(path: Path, episode: int, *, duration_s: float = 2.0, task: str = "pick-place",
-           success: bool = True, hole_s: tuple[float, float] | None = None, camera: bool = True) -> Path:
+           success: bool = True, hole_s: tuple[float, float] | None = None, camera: bool = True,
+           right_turn_rad: float = 0.0) -> Path:
     """An episode as the recorder writes it: joint states, applied commands and left tactile at 100 Hz,
     the sim's scene at 50 Hz, a 30 Hz camera. ``hole_s``: the joint states stop from ``hole_s[0]`` for
-    ``hole_s[1]`` seconds."""
+    ``hole_s[1]`` seconds. ``right_turn_rad``: the right joint5 turns by this much over the episode."""
     w = EpisodeWriter(path, WriterSettings(min_free_disk_bytes=0, foxglove=False, queue_max_messages=100_000))
     w.start({"episode": {"task": task}})
     for i in range(int(duration_s * 100) + 1):
@@ -70,6 +71,8 @@ def record(path: Path, episode: int, *, duration_s: float = 2.0, task: str = "pi
         for side in ("left", "right"):
             q = np.zeros(7)
             q[0] = q0_of(t_s, episode) if side == "left" else -0.2
+            if side == "right":
+                q[4] = right_turn_rad * t_s / duration_s
             if not (hole_s and hole_s[0] <= t_s < hole_s[0] + hole_s[1]):
                 w.submit(Item(keys.JOINT_STATE(side=side).key, JointState(
                     side=side, stamp_ns=t_ns, seq=i, arm_q_rad=q, arm_dq_rad_s=np.zeros(7),

@@ -191,6 +191,31 @@ def test_objects_by_position_only_for_a_policy_that_should_not_see_a_round_toys_
         export_lerobot(episodes, tmp_path / "bad", fps=10, images=False, object_fields=("x", "yaw"))
 
 
+def test_demonstrations_that_turn_a_joint_both_ways_are_said_and_one_way_can_be_kept(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # the right forearm to +3 or −3 rad for the same task: a regressing policy averages them into neither
+    turns = {"p1.mcap": 3.1, "m1.mcap": -3.0, "p2.mcap": 3.3, "m2.mcap": -3.2, "small.mcap": 0.4}
+    eps = [record(tmp_path / name, i, right_turn_rad=t, camera=False) for i, (name, t) in enumerate(turns.items())]
+    both = export_lerobot(eps, tmp_path / "both", fps=10, images=False)
+    (warning,) = both.warnings
+    assert warning.startswith("right/joint5 turns two ways: + in 2 episodes (by 3.1 to 3.3 rad), − in 2 (by 3.0 "
+                              "to 3.2)") and "--turn right/joint5=-" in warning
+
+    one = export_lerobot(eps, tmp_path / "one", fps=10, images=False, turns=[("right/joint5", -1)])
+    assert [e["file"] for e in one.episodes] == ["m1.mcap", "m2.mcap"] and not one.warnings
+    assert {s["file"] for s in one.skipped} == {"p1.mcap", "p2.mcap", "small.mcap"}
+    assert "p1.mcap: right/joint5 turned + by 3.10 rad" in one.skipped[0]["reason"]
+
+    assert export_cli([*map(str, eps), "--format", "zarr", "--no-images", "--out", str(tmp_path / "z"),
+                       "--turn", "right/joint5=+"]) == 0
+    err = capsys.readouterr().err
+    assert "left out m1.mcap: right/joint5 turned − by 3.00 rad" in err and "warning" not in err
+    assert export_cli([*map(str, eps), "--out", str(tmp_path / "bad"), "--turn", "right/joint9=+"]) == 1
+    assert "--turn right/joint9: no such state column; the state's: left/joint1" in capsys.readouterr().err
+    assert export_cli([*map(str, eps), "--out", str(tmp_path / "bad"), "--turn", "right/joint5"]) == 1
+    assert "expected JOINT=+ or JOINT=-" in capsys.readouterr().err
+
+
 def test_odd_image_sizes_and_fractional_fps_are_refused_with_the_fix(episodes: list[Path], tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="positive whole number"):
         export_lerobot(episodes, tmp_path / "a", fps=7.5)  # type: ignore[arg-type]

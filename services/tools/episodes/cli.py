@@ -183,6 +183,7 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
     from bunny.robots.robotfile import RobotFileError, load_robot
     from bunny_services.tools.episodes.export import MAX_GAP_S, ExportError, export_zarr
     from bunny_services.tools.episodes.lerobot import export_lerobot
+    from bunny_services.tools.episodes.ways import parse_turn
 
     p = argparse.ArgumentParser(prog="bunny export",
                                 description="Episodes -> a training dataset: zarr (Diffusion Policy / DP3 layout) "
@@ -202,6 +203,10 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
                    help="lerobot: the sim's objects in observation.environment_state by these of x,y,z,qw,qx,qy,qz "
                         "only (e.g. x,y,z: positions; default all seven)")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
+    p.add_argument("--turn", action="append", default=[], metavar="JOINT=+|-",
+                   help="keep only the episodes that turn this state column (e.g. right/joint5) this way: its "
+                        "largest excursion from where it started; repeatable. The export says which joints turn "
+                        "both ways")
     p.add_argument("--max-gap-s", type=float, default=MAX_GAP_S,
                    help="the longest hole in a stream filled by interpolation; an episode with a longer one is "
                         "left out, and said so (default %(default)s)")
@@ -214,6 +219,7 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
                   only_success=args.only_success, max_gap_s=args.max_gap_s)
     fields = [f.strip() for f in args.object_fields.split(",")] if args.object_fields else None
     try:
+        common["turns"] = [parse_turn(t) for t in args.turn]
         robot = load_robot(args.robot) if args.robot else None
         if args.format == "lerobot":
             if args.rate_hz != int(args.rate_hz):
@@ -224,11 +230,13 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
             raise ExportError("--tactile-in-state and --object-fields are for --format lerobot")
         else:
             rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, robot=robot, **common)
-    except (ExportError, RobotFileError, OSError) as exc:
+    except (ExportError, RobotFileError, OSError, ValueError) as exc:
         print(f"bunny export: {exc}", file=sys.stderr)
         return 1
     for s in rep.skipped:
         print(f"bunny export: left out {s['reason']}", file=sys.stderr)
+    for w in rep.warnings:
+        print(f"bunny export: warning: {w}", file=sys.stderr)
     print(f"{rep.output}: {len(rep.episodes)} episodes, {rep.steps} steps at {args.rate_hz:g} Hz")
     return 0
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,6 +47,7 @@ from bunny.messages import SIDES, Side
 from bunny.robots.robotfile import Robot, RobotFileError, load_robot
 from bunny.service import DEFAULT_ROBOT
 from bunny_services.tools.episodes.episode_file import EpisodeFile, Stream, read_episode
+from bunny_services.tools.episodes.ways import Turn, Ways, check_turns, wrong_way
 
 log = logging.getLogger("bunny.recorder.export")
 
@@ -273,8 +274,10 @@ class ExportReport:
     output: str
     episodes: list[dict[str, Any]]
     steps: int
-    #: episodes left out, each ``{"file", "reason"}`` (a gap longer than ``max_gap_s``)
+    #: episodes left out, each ``{"file", "reason"}`` (a gap longer than ``max_gap_s``, a wrong turn)
     skipped: list[dict[str, str]] = field(default_factory=list)
+    #: what a policy trained on the dataset would trip on (:class:`~.ways.Ways`)
+    warnings: list[str] = field(default_factory=list)
 
 
 _EXPORTED = tuple(t.pattern.split("/") for t in (
@@ -289,32 +292,49 @@ def exported_key(key: str) -> bool:
 
 
 def aligned_episodes(paths: list[Path], skipped: list[dict[str, str]], *, only_success: bool = False,
+                     turns: Sequence[Turn] = (), ways: Ways | None = None,
                      **align_kw: Any) -> Iterator[tuple[EpisodeFile, Aligned]]:
-    """Each episode aligned, one at a time; one with a gap is logged, appended to ``skipped`` and left out."""
+    """Each episode aligned, one at a time; one with a gap, or that turns a joint of ``turns`` the other
+    way, is logged, appended to ``skipped`` and left out. ``ways`` tallies the turns of those yielded."""
     for path in paths:
         ep = read_episode(path, keys=exported_key)
         if only_success and ep.success is not True:
             log.info("skipping %s (success=%s)", path, ep.success)
             continue
         try:
-            yield ep, align(ep, **align_kw)
+            a = align(ep, **align_kw)
         except GapError as exc:
             log.warning("skipping %s", exc)
             skipped.append({"file": ep.path.name, "reason": str(exc)})
+            continue
+        try:
+            check_turns(turns, a.state_names)
+        except KeyError as exc:
+            raise ExportError(exc.args[0]) from None
+        why = wrong_way(turns, a.state, a.state_names)
+        if why is not None:
+            log.info("skipping %s: %s", ep.path.name, why)
+            skipped.append({"file": ep.path.name, "reason": f"{ep.path.name}: {why}"})
+            continue
+        if ways is not None:
+            ways.add(a.state, a.state_names)
+        yield ep, a
 
 
 def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, images: bool = True,
                 image_size: tuple[int, int] | None = None, tactile: bool = True,
                 overwrite: bool = False, only_success: bool = False, robot: Robot | None = None,
-                max_gap_s: float = MAX_GAP_S) -> ExportReport:
+                max_gap_s: float = MAX_GAP_S, turns: Sequence[Turn] = ()) -> ExportReport:
     import zarr
 
     output = Path(output)
     if output.exists() and not overwrite:
         raise FileExistsError(f"{output} exists (use --overwrite)")
     skipped: list[dict[str, str]] = []
-    aligned = list(aligned_episodes(paths, skipped, only_success=only_success, rate_hz=rate_hz, images=images,
-                                    image_size=image_size, tactile=tactile, robot=robot, max_gap_s=max_gap_s))
+    ways = Ways()
+    aligned = list(aligned_episodes(paths, skipped, only_success=only_success, turns=turns, ways=ways,
+                                    rate_hz=rate_hz, images=images, image_size=image_size, tactile=tactile,
+                                    robot=robot, max_gap_s=max_gap_s))
     if not aligned:
         raise ExportError("no episode to export" + "".join(f"; {s['reason']}" for s in skipped))
     first = aligned[0][1]
@@ -351,4 +371,4 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
                     "points_columns": ["x_m", "y_m", "z_m", "force_active", "impulse_active"],
                     "sites": first.tactile_sites},
     })
-    return ExportReport(str(output), episodes, int(ends[-1]), skipped)
+    return ExportReport(str(output), episodes, int(ends[-1]), skipped, ways.warnings())

@@ -40,6 +40,7 @@ from bunny.features import image_key
 from bunny.robots.robotfile import Robot
 from bunny_services.tools.episodes.episode_file import EpisodeFile
 from bunny_services.tools.episodes.export import MAX_GAP_S, Aligned, ExportError, ExportReport, aligned_episodes
+from bunny_services.tools.episodes.ways import Turn, Ways
 
 CODEBASE_VERSION = "v3.0"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
@@ -279,7 +280,7 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
                    image_size: tuple[int, int] | None = None, tactile: bool = True, overwrite: bool = False,
                    only_success: bool = False, robot: Robot | None = None, max_gap_s: float = MAX_GAP_S,
                    codec: str = VIDEO_CODEC, state_with_tactile: bool = False,
-                   object_fields: Sequence[str] | None = None) -> ExportReport:
+                   object_fields: Sequence[str] | None = None, turns: Sequence[Turn] = ()) -> ExportReport:
     """Write ``paths`` as one LeRobotDataset at ``output`` (its ``root``); one episode at a time in memory.
     ``state_with_tactile``: :func:`tactile_in_state`; ``object_fields``: :func:`with_object_fields`."""
     from bunny_services.tools.episodes.export import recorded_robot
@@ -293,10 +294,12 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
         shutil.rmtree(output)
     writer = _Writer(output, int(fps), codec)
     skipped: list[dict[str, str]] = []
+    ways = Ways()
     first: EpisodeFile | None = None
     try:
-        for ep, a in aligned_episodes(paths, skipped, only_success=only_success, rate_hz=float(fps), images=images,
-                                      image_size=image_size, tactile=tactile, robot=robot, max_gap_s=max_gap_s):
+        for ep, a in aligned_episodes(paths, skipped, only_success=only_success, turns=turns, ways=ways,
+                                      rate_hz=float(fps), images=images, image_size=image_size, tactile=tactile,
+                                      robot=robot, max_gap_s=max_gap_s):
             if state_with_tactile:
                 a = tactile_in_state(a)
             if object_fields is not None:
@@ -316,4 +319,4 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
         raise
     episodes = [{"file": e["source_file"], "task": e["tasks"][0], "success": e["success"], "steps": e["length"]}
                 for e in writer.episodes]
-    return ExportReport(str(output), episodes, writer.total, skipped)
+    return ExportReport(str(output), episodes, writer.total, skipped, ways.warnings())
