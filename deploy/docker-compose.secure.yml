@@ -69,6 +69,13 @@ services:
       - ${BUNNY_TLS_DIR}/recorder.pem:/etc/bunny/tls/client.pem:ro
       - ${BUNNY_TLS_DIR}/recorder.key:/etc/bunny/tls/client.key:ro
 
+  policy-runner:                  # --profile policy
+    environment: *tls-env
+    volumes:
+      - ${BUNNY_TLS_DIR}/ca.pem:/etc/bunny/tls/ca.pem:ro
+      - ${BUNNY_TLS_DIR}/policy-runner.pem:/etc/bunny/tls/client.pem:ro
+      - ${BUNNY_TLS_DIR}/policy-runner.key:/etc/bunny/tls/client.key:ro
+
   view:
     environment: *tls-env
     volumes:

@@ -179,6 +179,30 @@ services:
       test: ["CMD", "bunny", "monitor", "--set", "duration_s=3", "--set", "expect=[view]",
              "--set", "instance=healthcheck-view", "--log-level", "warning"]
 
+  # A learned policy driving through arm-control's and hand-retarget's checks: `--profile policy`,
+  # with the training run's output (or a checkpoint) at $BUNNY_POLICY_DIR (docs/policies.md):
+  #   docker compose -f deploy/docker-compose.yml build robot-driver      # the bunny image, its base
+  #   BUNNY_POLICY_DIR=outputs/act-pick-place docker compose -f deploy/docker-compose.yml --profile policy up -d
+  policy-runner:
+    <<: *bunny
+    image: bunny-teleop-lerobot:0.1.0
+    build: { context: .., dockerfile: deploy/Dockerfile.lerobot }   # FROM the bunny image: build that first
+    profiles: [policy]
+    depends_on: [router, arm-control]
+    command: ["policy-runner"]
+    environment:
+      <<: *bunny-env
+      BUNNY_POLICY: /policy
+      BUNNY_RECORD_TASK: pick-place
+    volumes:
+      - ./zenoh:/etc/bunny/zenoh:ro
+      - ${BUNNY_POLICY_DIR:-./policy}:/policy:ro
+    healthcheck:
+      <<: *health
+      test: ["CMD", "bunny", "monitor", "--set", "duration_s=3", "--set", "expect=[policy-runner]",
+             "--set", "instance=healthcheck-policy-runner", "--log-level", "warning"]
+      start_period: 60s
+
 volumes:
   solver-cache:
   haptics-calibration:

@@ -43,6 +43,8 @@ DEPLOY = ROOT / "deploy"
 ZENOH_VERSION = importlib.metadata.version("eclipse-zenoh")
 #: bus members run from the bunny image; the router is zenohd; the monitor only checks health.
 BUS_SERVICES = sorted(set(DEPLOYED) - {"router"})
+#: run on demand, not by a target or the default profile: a learned policy driving
+ON_DEMAND = ["policy-runner"]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 
@@ -105,13 +107,17 @@ def test_images_are_pinned_and_the_router_is_the_wheels_zenoh(compose: dict[str,
     for name, svc in services.items():
         image = svc["image"]
         assert ":" in image and not image.endswith(":latest"), name
-        if name != "router":
+        if name == "policy-runner":  # lerobot and torch on the bunny image
+            assert image == f"bunny-teleop-lerobot:{version}"
+            assert svc["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile.lerobot"}
+            assert f"FROM bunny-teleop:{version}\n" in (DEPLOY / "Dockerfile.lerobot").read_text()
+        elif name != "router":
             assert image == f"bunny-teleop:{version}", name
             assert svc["build"] == {"context": "..", "dockerfile": "deploy/Dockerfile"}
 
 
 def test_healthchecks_ask_the_bus_for_each_services_liveliness_token(compose: dict[str, Any]) -> None:
-    for name in BUS_SERVICES:
+    for name in [*BUS_SERVICES, *ON_DEMAND]:
         check = compose["services"][name]["healthcheck"]
         test = check["test"]
         assert test[:3] == ["CMD", "bunny", "monitor"], name
@@ -210,16 +216,20 @@ def test_compose_files_pass_docker_composes_own_validation(tmp_path: Path) -> No
     assert done.returncode == 0, done.stderr
     resolved = json.loads(done.stdout)["services"]
     assert set(BUS_SERVICES) | {"router", "visionpro-sim"} == set(resolved)
+    done = subprocess.run([exe, *base, "--profile", "policy", "config", "--format", "json"],
+                          capture_output=True, text=True, timeout=60, env=env)
+    assert done.returncode == 0, done.stderr
+    assert set(BUS_SERVICES) | {"router", *ON_DEMAND} == set(json.loads(done.stdout)["services"])
 
     # The secure override: each bus member mounts its own identity and speaks TLS.
     secure = [*base, "-f", str(DEPLOY / "docker-compose.secure.yml")]
     missing = subprocess.run([exe, *secure, "config", "-q"], capture_output=True, text=True, timeout=60, env=env)
     assert missing.returncode != 0 and "BUNNY_TLS_DIR" in missing.stderr
-    done = subprocess.run([exe, *secure, "config", "--format", "json"], capture_output=True, text=True, timeout=60,
-                          env={**env, "BUNNY_TLS_DIR": str(tmp_path)})
+    done = subprocess.run([exe, *secure, "--profile", "policy", "config", "--format", "json"], capture_output=True,
+                          text=True, timeout=60, env={**env, "BUNNY_TLS_DIR": str(tmp_path)})
     assert done.returncode == 0, done.stderr
     merged = json.loads(done.stdout)["services"]
-    for name in BUS_SERVICES:
+    for name in [*BUS_SERVICES, *ON_DEMAND]:
         svc = merged[name]
         mounts = {v["target"]: v["source"] for v in svc["volumes"]}
         assert mounts["/etc/bunny/tls/client.pem"] == str(tmp_path / f"{name}.pem"), name
@@ -375,7 +385,7 @@ def test_verify_catches_a_broken_unit(systemd_root: Path) -> None:
 
 
 def test_one_unit_per_service_with_restart_and_environment_files() -> None:
-    assert sorted(p.name for p in UNITS) == sorted(f"bunny-{s}.service" for s in [*BUS_SERVICES, "router"])
+    assert sorted(p.name for p in UNITS) == sorted(f"bunny-{s}.service" for s in [*BUS_SERVICES, "router", *ON_DEMAND])
     for path in UNITS:
         name = path.name.removeprefix("bunny-").removesuffix(".service")
         unit = _unit(path)
@@ -404,13 +414,14 @@ def test_targets_want_their_units() -> None:
     def wants(target: str) -> set[str]:
         return set(" ".join(_values(_unit(DEPLOY / "systemd" / target), "Unit", "Wants")).split())
 
-    every = {p.name for p in UNITS}
+    on_demand = {f"bunny-{s}.service" for s in ON_DEMAND}
+    every = {p.name for p in UNITS} - on_demand
     robot, compute = wants("bunny-robot-host.target"), wants("bunny-compute-host.target")
     assert wants("bunny.target") == every
     assert robot | compute == every and not robot & compute
     assert {"bunny-router.service", "bunny-robot-driver.service"} <= robot
     assert "bunny-arm-control.service" in compute
-    for path in UNITS:
+    for path in UNITS:  # an on-demand unit stops with its host's target
         part_of = set(" ".join(_values(_unit(path), "Unit", "PartOf")).split())
         host = "bunny-robot-host.target" if path.name in robot else "bunny-compute-host.target"
         assert part_of == {"bunny.target", host}, path.name

@@ -19,7 +19,7 @@ shift
 clients=("$@")
 if [ ${#clients[@]} -eq 0 ]; then
   clients=(robot-driver haptics-driver pose-bridge hand-retarget
-           arm-control recorder view monitor operator intruder)
+           arm-control recorder policy-runner view monitor operator intruder)
 fi
 days=${CERT_DAYS:-10}
 mkdir -p "$out"
