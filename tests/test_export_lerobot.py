@@ -190,6 +190,16 @@ def test_objects_by_position_only_for_a_policy_that_should_not_see_a_round_toys_
     with pytest.raises(ExportError, match="yaw is not one of x, y, z, qw"):
         export_lerobot(episodes, tmp_path / "bad", fps=10, images=False, object_fields=("x", "yaw"))
 
+    # where the object is from a hand: the offset a grasp must get right (the recording's left ee is at 0)
+    rel = tmp_path / "rel"
+    export_lerobot(episodes, rel, fps=10, images=False, object_fields=("left_ee_dx", "left_ee_dy", "left_ee_dz"))
+    f = json.loads((rel / "meta/info.json").read_text())["features"]["observation.environment_state"]
+    assert f["names"] == ["toy/left_ee_dx", "toy/left_ee_dy", "toy/left_ee_dz"]
+    env = np.array(pq.read_table(rel / "data/chunk-000/file-000.parquet").to_pydict()["observation.environment_state"])
+    np.testing.assert_allclose(env, full[:, :3], atol=1e-6)
+    with pytest.raises(ExportError, match="an ee frame asked for in --object-fields is not in the recorded scene"):
+        export_lerobot(episodes, tmp_path / "noee", fps=10, images=False, object_fields=("right_ee_dx",))
+
 
 def test_demonstrations_that_turn_a_joint_both_ways_are_said_and_one_way_can_be_kept(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -171,6 +171,14 @@ def test_features_are_matched_to_the_robot_by_name_and_a_mismatch_names_what_the
     latest.scene = SceneState(stamp_ns=1, seq=0, sim_time_s=0.0, bodies=[BodyPose(name="toy", T_world_body=T_toy),
                                                                      BodyPose(name="bin", T_world_body=T_bin)])
     assert m.observation(latest)[ENVIRONMENT] == pytest.approx([0.6, -0.25, 0.05, 0.5])
+    # ... and where an object is from the right hand (--object-fields right_ee_dx,...), from the ee in the scene
+    seen.inputs = {**seen.inputs, ENVIRONMENT: Feature(ENVIRONMENT, (2,), ("toy/right_ee_dx", "toy/right_ee_dy"))}
+    m = ObservationMap.build(seen, ROBOT)
+    T_ee = np.eye(4)
+    T_ee[:3, 3] = (0.5, -0.2, 0.1)
+    latest.scene = SceneState(stamp_ns=1, seq=0, sim_time_s=0.0, bodies=[
+        BodyPose(name="toy", T_world_body=T_toy), BodyPose(name="right_ee", T_world_body=T_ee)])
+    assert m.observation(latest)[ENVIRONMENT] == pytest.approx([0.1, -0.05])
     seen.inputs = {ENVIRONMENT: Feature(ENVIRONMENT, (1,), ("toy/yaw",))}
     with pytest.raises(PolicyError, match="'toy/yaw': an environment name is <object>/<field>"):
         ObservationMap.build(seen, ROBOT)

@@ -42,7 +42,6 @@ import numpy as np
 from bunny import features as F
 from bunny import keys
 from bunny.errors import BunnyError
-from bunny.frames import quat_wxyz_from_matrix
 from bunny.messages import SIDES, Side
 from bunny.robots.robotfile import Robot, RobotFileError, load_robot
 from bunny.service import DEFAULT_ROBOT
@@ -162,7 +161,10 @@ def recorded_robot(ep: EpisodeFile) -> Robot:
 
 def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
           image_size: tuple[int, int] | None = None, tactile: bool = True, robot: Robot | None = None,
-          max_gap_s: float = MAX_GAP_S) -> Aligned:
+          max_gap_s: float = MAX_GAP_S, object_fields: Sequence[str] = F.POSE_FIELDS) -> Aligned:
+    """``object_fields``: of bunny.features.FIELDS, what each sim object holds in ``environment``."""
+    if bad := [f for f in object_fields if f not in F.FIELDS]:
+        raise ExportError(f"--object-fields: {', '.join(bad)} is not one of {', '.join(F.FIELDS)}")
     robot = robot if robot is not None else recorded_robot(ep)
     sides = _sides(ep)
     if not sides:
@@ -217,7 +219,9 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
                     frames.append(cache[int(i)])
                 out.images[name] = np.stack(frames)
     if scene is not None:
-        out.environment, out.environment_names = _environment(t, scene)
+        out.environment, out.environment_names = _environment(t, scene, object_fields)
+    elif tuple(object_fields) != F.POSE_FIELDS:
+        raise ExportError(f"{ep.path.name}: --object-fields, but no scene state was recorded (simulation only)")
     out.tactile_sites = [f"{s}/{n}" for s in sides if keys.TACTILE(side=s).key in ep.streams
                          for n in robot.spec.hands[s].sensor_names]
     if tactile:
@@ -225,19 +229,24 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
     return out
 
 
-def _environment(t: np.ndarray, scene: Stream) -> tuple[np.ndarray, list[str]]:
-    """The sim's objects on the grid: positions interpolated, orientations too (then renormalised, w >= 0)."""
+def _environment(t: np.ndarray, scene: Stream, fields: Sequence[str]) -> tuple[np.ndarray, list[str]]:
+    """The sim's objects' ``fields`` on the grid: positions interpolated, orientations too (then
+    renormalised, w >= 0), offsets from the ee frames too."""
     objects = sorted({b["name"] for b in scene.messages[0]["bodies"]} - F.ROBOT_BODIES)
     rows = []
     for msg in scene.messages:
         poses = {b["name"]: np.asarray(b["T_world_body"], float) for b in msg["bodies"]}
-        rows.append(np.concatenate([np.r_[poses[o][:3, 3], quat_wxyz_from_matrix(poses[o][:3, :3])]
-                                    for o in objects]) if objects else np.zeros(0))
+        ee = {b: poses[b][:3, 3] for b in F.ROBOT_BODIES if b in poses}
+        rows.append(np.concatenate([F.object_fields(ee, poses[o]) for o in objects]) if objects else np.zeros(0))
     values = interp(t, scene, np.asarray(rows))
+    n = len(F.FIELDS)
     for k in range(len(objects)):
-        q = values[:, 7 * k + 3:7 * k + 7]
-        values[:, 7 * k + 3:7 * k + 7] = q / np.linalg.norm(q, axis=1, keepdims=True)
-    return values.astype(np.float32), F.environment_names(objects)
+        q = values[:, n * k + 3:n * k + 7]
+        values[:, n * k + 3:n * k + 7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    keep = [n * k + F.FIELDS.index(f) for k in range(len(objects)) for f in fields]
+    if np.isnan(values[:, keep]).any():
+        raise ExportError(f"{scene.key}: an ee frame asked for in --object-fields is not in the recorded scene")
+    return values[:, keep].astype(np.float32), F.environment_names(objects, fields)
 
 
 def _tactile(ep: EpisodeFile, columns: dict[Side, tuple[slice, slice]], t: np.ndarray, out: Aligned,

@@ -265,24 +265,16 @@ def tactile_in_state(a: Aligned) -> Aligned:
                    state_names=[*a.state_names, *a.tactile_sites])
 
 
-def with_object_fields(a: Aligned, fields: Sequence[str]) -> Aligned:
-    """``observation.environment_state`` cut to ``fields`` of each object (``x, y, z``: positions
-    only, for objects whose turn about the vertical does not matter to the task, as the round toy's)."""
-    if a.environment is None:
-        raise ExportError("--object-fields: the episode has no scene state (not recorded in simulation)")
-    if bad := [f for f in fields if f not in F.POSE_FIELDS]:
-        raise ExportError(f"--object-fields: {', '.join(bad)} is not one of {', '.join(F.POSE_FIELDS)}")
-    keep = [i for i, n in enumerate(a.environment_names) if n.rpartition("/")[2] in fields]
-    return replace(a, environment=a.environment[:, keep], environment_names=[a.environment_names[i] for i in keep])
-
-
 def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bool = True,
                    image_size: tuple[int, int] | None = None, tactile: bool = True, overwrite: bool = False,
                    only_success: bool = False, robot: Robot | None = None, max_gap_s: float = MAX_GAP_S,
                    codec: str = VIDEO_CODEC, state_with_tactile: bool = False,
                    object_fields: Sequence[str] | None = None, turns: Sequence[Turn] = ()) -> ExportReport:
     """Write ``paths`` as one LeRobotDataset at ``output`` (its ``root``); one episode at a time in memory.
-    ``state_with_tactile``: :func:`tactile_in_state`; ``object_fields``: :func:`with_object_fields`."""
+    ``state_with_tactile``: :func:`tactile_in_state`; ``object_fields``: of bunny.features.FIELDS, what
+    each sim object holds in ``observation.environment_state`` (default its pose: x, y, z, qw, qx, qy,
+    qz; ``x,y,z``: positions only, for objects whose turn about the vertical does not matter to the
+    task, as the round toy's; ``right_ee_dx,right_ee_dy,right_ee_dz``: where it is from the right hand)."""
     from bunny_services.tools.episodes.export import recorded_robot
 
     if int(fps) != fps or fps <= 0:
@@ -299,11 +291,10 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
     try:
         for ep, a in aligned_episodes(paths, skipped, only_success=only_success, turns=turns, ways=ways,
                                       rate_hz=float(fps), images=images, image_size=image_size, tactile=tactile,
-                                      robot=robot, max_gap_s=max_gap_s):
+                                      robot=robot, max_gap_s=max_gap_s,
+                                      object_fields=F.POSE_FIELDS if object_fields is None else tuple(object_fields)):
             if state_with_tactile:
                 a = tactile_in_state(a)
-            if object_fields is not None:
-                a = with_object_fields(a, object_fields)
             if first is None:
                 first = ep
                 writer.declare(a, robot if robot is not None else recorded_robot(ep))
