@@ -72,7 +72,8 @@ def environment_columns(names: Sequence[str]) -> tuple[list[str], list[int]]:
 def object_fields(positions: dict[str, np.ndarray], T_world_body: np.ndarray) -> np.ndarray:
     """One object's FIELDS: position, orientation (w >= 0), offsets from the ee frames in
     ``positions`` (NaN for one that is not there)."""
-    rel = [T_world_body[:3, 3] - positions[ee] if ee in positions else np.full(3, np.nan) for ee in sorted(ROBOT_BODIES)]
+    rel = [T_world_body[:3, 3] - positions[ee] if ee in positions else np.full(3, np.nan)
+           for ee in sorted(ROBOT_BODIES)]
     return np.r_[T_world_body[:3, 3], quat_wxyz_from_matrix(T_world_body[:3, :3]), *rel]
 
 
