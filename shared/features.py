@@ -51,7 +51,7 @@ def scene_objects(scene: SceneState) -> list[str]:
     return sorted(b.name for b in scene.bodies if b.name not in ROBOT_BODIES)
 
 
-def environment_names(objects: Sequence[str], fields: Sequence[str] = FIELDS) -> list[str]:
+def environment_names(objects: Sequence[str], fields: Sequence[str]) -> list[str]:
     return [f"{o}/{f}" for o in objects for f in fields]
 
 

@@ -201,7 +201,8 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
                         "only the state and images)")
     p.add_argument("--object-fields", metavar="FIELDS",
                    help="lerobot: the sim's objects in observation.environment_state by these of x,y,z,qw,qx,qy,qz "
-                        "only (e.g. x,y,z: positions; default all seven)")
+                        "and {left,right}_ee_d{x,y,z} (each object from that ee frame) only (e.g. x,y,z: "
+                        "positions; default the seven pose fields)")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
     p.add_argument("--turn", action="append", default=[], metavar="JOINT=+|-",
                    help="keep only the episodes that turn this state column (e.g. right/joint5) this way: its "

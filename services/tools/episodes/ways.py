@@ -33,10 +33,10 @@ def parse_turn(spec: str) -> Turn:
     return name, 1 if sign == "+" else -1
 
 
-def turn_rad(q: np.ndarray) -> float:
-    """The signed largest excursion of one joint's course ``q`` (N,) from its first value."""
-    d = np.asarray(q, dtype=float) - float(q[0])
-    return float(d[int(np.argmax(np.abs(d)))]) if d.size else 0.0
+def turns_rad(state: np.ndarray) -> np.ndarray:
+    """Each column's turn in ``state`` (N, D): its signed largest excursion from its first value, (D,)."""
+    d = np.asarray(state, dtype=float) - state[:1]
+    return d[np.argmax(np.abs(d), axis=0), np.arange(d.shape[1])]
 
 
 def sign_name(sign: int) -> str:
@@ -53,7 +53,7 @@ class Ways:
     def add(self, state: np.ndarray, names: Sequence[str]) -> None:
         if not self.names:
             self.names = list(names)
-        self.turns.append(np.array([turn_rad(state[:, j]) for j in range(state.shape[1])]))
+        self.turns.append(turns_rad(state))
 
     def warnings(self) -> list[str]:
         if not self.turns:
@@ -78,8 +78,9 @@ def check_turns(turns: Sequence[Turn], names: Sequence[str]) -> None:
 
 def wrong_way(turns: Sequence[Turn], state: np.ndarray, names: Sequence[str]) -> str | None:
     """Why an episode (its state (N, D), columns ``names``) does not turn as ``turns`` ask (None: it does)."""
+    per_column = turns_rad(state)
     for name, sign in turns:
-        t = turn_rad(state[:, list(names).index(name)])
+        t = float(per_column[list(names).index(name)])
         if t * sign <= 0:
             return f"{name} turned {sign_name(int(np.sign(t) or -sign))} by {abs(t):.2f} rad (--turn {name}=" \
                    f"{'+' if sign > 0 else '-'} keeps those that turn {sign_name(sign)})"
