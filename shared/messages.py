@@ -34,6 +34,10 @@ def both_sides(left: _T, right: _T) -> dict[Side, _T]:
 
 StampNs = Annotated[int, Field(ge=0, lt=2**63)]
 Seq = Annotated[int, Field(ge=0, lt=2**63)]
+#: A joint command's plan stamp: the instant (sender's wall clock, ns) its speed bound counts
+#: from. A sender bounds each step by v_max over the time between two commands' plan stamps, so
+#: the receiver judges the planned speed on them, not on when commands arrive (0: not given).
+PlanStampNs = Annotated[int, Field(ge=0, lt=2**63)]
 #: Sequence number of the upstream message a command was computed from (-1: none).
 SourceSeq = Annotated[int, Field(ge=-1, lt=2**63)]
 Name = Annotated[str, Field(min_length=1, max_length=128)]
@@ -107,11 +111,12 @@ class HandJointCommand(Message):
     """Hand joint targets for one side (hand-retarget -> robot-driver; also the applied command)."""
 
     SCHEMA = "bunny.HandJointCommand"
-    VERSION = (1, 0)
+    VERSION = (1, 1)  # 1.1: plan_stamp_ns
     MAX_BYTES = _COMMAND_MAX_BYTES
 
     side: Side
     stamp_ns: StampNs
+    plan_stamp_ns: PlanStampNs = 0
     source_seq: SourceSeq = -1
     q_active_rad: Vector = Field(description="Actuated joints, in the hand config's order")
     q_full_rad: Vector = Field(description="All joints, passive (coupled) ones included")
@@ -121,11 +126,12 @@ class ArmJointCommand(Message):
     """Arm joint targets for one side, wire order (arm-control -> robot-driver; also the applied command)."""
 
     SCHEMA = "bunny.ArmJointCommand"
-    VERSION = (1, 1)  # 1.1: arms of 6 joints too
+    VERSION = (1, 2)  # 1.1: arms of 6 joints too; 1.2: plan_stamp_ns
     MAX_BYTES = _COMMAND_MAX_BYTES
 
     side: Side
     stamp_ns: StampNs
+    plan_stamp_ns: PlanStampNs = 0
     source_seq: SourceSeq = -1
     q_rad: ArmVector
 

@@ -18,6 +18,7 @@ from bunny.messages import (
     JointState,
     ServiceStats,
 )
+from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.service import ServiceThread
 from bunny.stat_names import ArmControlCounter, per_side
 from bunny_services.arm_control.config import ArmControlConfig
@@ -140,6 +141,14 @@ def test_service_follows_the_wrists_and_obeys_clutch_init_and_staleness(router) 
         reply = bus.request(keys.ARM_INIT_RPC, ArmInitRequest(mode="align_center", motion_scale=0.5))
         assert reply.ok and "align_center" in reply.detail
         time.sleep(0.3)
+    # Every step, holds and the 6 cm move included, keeps to v_max over its plan stamps' interval:
+    # the timeline robot-driver judges speed on (the send stamps bunch with the solves' jitter).
+    v_max = XARM7_TELEOP_V_MAX_RAD_S
+    for s in cmds:
+        plan_s = np.array([c.plan_stamp_ns for c in cmds[s]]) * 1e-9
+        q = np.array([c.q_rad for c in cmds[s]])
+        assert np.all(np.diff(plan_s) > 0)
+        assert np.all(np.abs(np.diff(q, axis=0)) <= v_max * np.diff(plan_s)[:, None] + 1e-9)
     gauges = stats[-1].gauges
     for name in ("left/solve_ms_p50", "left/min_sphere_dist_m", "left/sigma_min", "left/iterations",
                  "right/solve_ms_p99", "right/active_terms"):

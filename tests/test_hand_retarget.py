@@ -209,18 +209,26 @@ def scripted_sequence(n: int) -> list[np.ndarray]:
 
 @pytest.mark.parametrize("coupling", ["exact", "linear"])
 def test_every_command_is_inside_the_limits_and_on_the_coupling(coupling: str) -> None:
+    """Inside by the robot-driver's margin too (``limit_inset_rad``), so it clamps none: the
+    open hand, whose fingers want their lower limit, gets it plus the inset."""
     rng = np.random.default_rng(11)
     for side in SIDES:
         ch = channel(side, coupling=coupling)
-        stamp = 0
+        inset = ch.spec.filter.limit_inset_rad
+        lo, hi = ch.retargeter.active_lower + inset, ch.retargeter.active_upper - inset
+        assert inset == 0.01
+        stamp, at_inset = 0, False
         for angles in scripted_sequence(120):
             stamp += 11_111_111
             noisy = keypoints(angles, side) + rng.normal(0, 0.01, (21, 3))  # noisy tracking
             out = ch.step_keypoints(noisy, stamp)
             assert out.q_active.shape == (6,) and out.q_full.shape == (10,)
+            assert np.all(out.q_active >= lo) and np.all(out.q_active <= hi), (out.q_active, lo, hi)
+            at_inset |= bool(np.any(out.q_active == lo))
             passive_ok(ch.retargeter, out.q_full, coupling)
             np.testing.assert_array_equal(out.q_full[[HAND_JOINT_NAMES.index(n) for n in HAND_ACTIVE_JOINT_NAMES]],
                                           out.q_active)
+        assert at_inset
 
 
 def tracked_pose(angles: np.ndarray, side: str, tracked: bool = True) -> HandPose:

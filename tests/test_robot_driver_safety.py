@@ -64,6 +64,25 @@ def test_every_step_respects_the_velocity_cap_and_the_joint_limits() -> None:
         prev = q
 
 
+
+def test_a_command_counts_as_too_fast_on_its_senders_plan_timeline_not_on_its_arrival() -> None:
+    """A plan at 0.85 v_max, one command per 12.5 ms, arriving in bunches (two 1 ms apart, then a
+    24 ms gap): judged by its plan stamps none is too fast; the same arrivals without plan stamps
+    count every bunched one; a plan faster than v_max counts however its commands arrive."""
+    plan_dt_s, step = 0.0125, 0.85 * V_MAX * 0.0125
+    arrivals = [0.1 + 0.025 * (k // 2) + 0.001 * (k % 2) for k in range(40)]
+
+    def speed_clamps(delta: np.ndarray, *, plan_stamps: bool) -> int:
+        g = started()
+        for k, t in enumerate(arrivals):
+            plan_ns = int(1e9 + k * plan_dt_s * 1e9) if plan_stamps else None
+            assert g.command(k * delta, t, plan_stamp_ns=plan_ns) is None
+        return g.clamped.get("speed", 0)
+
+    assert speed_clamps(step, plan_stamps=True) == 0
+    assert speed_clamps(step, plan_stamps=False) == 20  # every second one
+    assert speed_clamps(1.2 * V_MAX * plan_dt_s, plan_stamps=True) == 39
+
 def test_stale_commands_hold_the_last_applied_target_and_resume_with_a_ramp() -> None:
     g = started(timeout_s=0.1)
     t, _ = run(g, 0.0, 10.0, np.full(7, 0.5))  # converged

@@ -73,6 +73,11 @@ class ArmControl(Service[ArmControlConfig]):
         self.bus.serve(keys.SOURCE_RPC, self._on_source)
         self.q_cmd: dict[Side, np.ndarray | None] = {s: None for s in SIDES}
         self._last_cmd_s: dict[Side, float] = {s: 0.0 for s in SIDES}
+        # Each command carries its tick's wall clock as its plan stamp: a step is bounded by
+        # v_max over the time between ticks, so these stamps show the motion as planned (the
+        # right arm's solve after the left's, or a slow solve, shortens only the send stamps).
+        self._tick_s, self._tick_ns = 0.0, 0
+        self._last_plan_ns: dict[Side, int] = {s: 0 for s in SIDES}
         self._last_seq: int | None = None
         self._last_frame_s = 0.0
         self._last_hold_s = 0.0
@@ -133,7 +138,8 @@ class ArmControl(Service[ArmControlConfig]):
         self.loops["control"] = loop
         while loop.wait(stop, wake=self._frame_arrived):
             got = self.frames.get()
-            now = time.monotonic()
+            now = self._tick_s = time.monotonic()
+            self._tick_ns = time.time_ns()
             if now - self._last_source_pub_s >= 1.0:
                 with self._lock:
                     self._publish_source()
@@ -213,8 +219,16 @@ class ArmControl(Service[ArmControlConfig]):
         for s in SIDES:
             q = self.q_cmd[s]
             if q is not None:
-                self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=seq, q_rad=q))
+                self._last_cmd_s[s] = self._tick_s  # the next step's speed bound counts from here
+                self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), plan_stamp_ns=self._plan_ns(s),
+                                                 source_seq=seq, q_rad=q))
                 self.counters.inc(per_side(s, Count.HOLD))
+
+    def _plan_ns(self, s: Side) -> int:
+        """This tick's plan stamp for side ``s``, strictly after its last one."""
+        stamp = max(self._tick_ns or time.time_ns(), self._last_plan_ns[s] + 1)
+        self._last_plan_ns[s] = stamp
+        return stamp
 
     def _on_frame(self, frame: HandTrackingFrame, now: float) -> None:
         q = {s: v for s in SIDES if (v := self.q_cmd[s]) is not None}
@@ -257,7 +271,8 @@ class ArmControl(Service[ArmControlConfig]):
         self._last_step[s] = step
         self.q_cmd[s] = step.q_rad
         self._last_cmd_s[s] = now
-        self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), source_seq=source_seq, q_rad=step.q_rad))
+        self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), plan_stamp_ns=self._plan_ns(s),
+                                         source_seq=source_seq, q_rad=step.q_rad))
 
     def gauges(self) -> dict[str, float]:
         g: dict[str, float] = {Gauge.ENGAGED.value: float(self.teleop.state == "engaged"),

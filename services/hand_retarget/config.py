@@ -75,6 +75,8 @@ class FilterSpec(_Strict):
     alpha: float = Field(default=0.4, gt=0, le=1, description="Low-pass weight of the new solution (1: no filter)")
     max_speed_rad_s: float = Field(default=6.0, gt=0, description="Largest commanded joint speed")
     max_dt_s: float = Field(default=0.05, gt=0, description="Longest frame gap the speed limit credits")
+    limit_inset_rad: float = Field(default=0.01, ge=0, le=0.2, description="Commands stay this far inside the "
+                                   "active joints' limits: the robot-driver's margin, so it clamps none of them")
 
 
 class HandSpec(_Strict):

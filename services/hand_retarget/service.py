@@ -112,8 +112,9 @@ class HandRetarget(Service[HandRetargetConfig]):
             self._warn(f"{side}/held_policy_{out.reason}", side=side, seq=target.seq)
         self.counters.inc(f"{side}/policy_targets")
         if self.channels[side].has_command:
-            self.pubs[side].put(HandJointCommand(side=side, stamp_ns=time.time_ns(), source_seq=target.seq,
-                                                 q_active_rad=out.q_active, q_full_rad=out.q_full))
+            self.pubs[side].put(HandJointCommand(side=side, stamp_ns=time.time_ns(), plan_stamp_ns=target.stamp_ns,
+                                                 source_seq=target.seq, q_active_rad=out.q_active,
+                                                 q_full_rad=out.q_full))
 
     def _process(self, received: Received[HandTrackingFrame]) -> None:
         max_age = self.config.max_frame_age_s
@@ -139,8 +140,8 @@ class HandRetarget(Service[HandRetargetConfig]):
                     self._warn(f"{side}/{what}", side=side, seq=frame.seq, status=status)
             if not channel.has_command:
                 continue  # nothing was ever commanded: nothing to hold
-            self.pubs[side].put(HandJointCommand(
-                side=side, stamp_ns=time.time_ns(), source_seq=frame.seq,
+            self.pubs[side].put(HandJointCommand(  # the speed limit counts on the capture stamps
+                side=side, stamp_ns=time.time_ns(), plan_stamp_ns=frame.capture_stamp_ns, source_seq=frame.seq,
                 q_active_rad=out.q_active, q_full_rad=out.q_full))
 
     def _warn(self, key: str, **info: object) -> None:

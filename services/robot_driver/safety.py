@@ -10,6 +10,11 @@ Every backend's targets pass through one :class:`JointGuard` per joint group (ar
   command one another keep their clocks within ``clock_skew_s`` (NTP/PTP on the lab network);
 * **watchdog**: no fresh command for ``timeout_s`` -> hold the last applied target (no drift,
   no extrapolation); when commands come back the target *ramps* to them at the velocity cap;
+* **speed count**: a command faster than ``v_max`` from the previous one is counted as clamped,
+  judged over the time between their *plan stamps* (the instant each sender's speed bound counts
+  from) where the sender gives them, else between their arrivals. Arrivals bunch with transport
+  and scheduling jitter, which the velocity clamp below absorbs: counted by arrival, a plan that
+  keeps to ``v_max`` looked too fast in about 5 % of the arms' commands;
 * **velocity clamp**: the applied target moves at most ``v_max_rad_s * dt`` per tick, per joint,
   with ``dt`` capped at ``max_dt_s`` (one nominal tick): a stalled loop resumes where it was,
   one tick's motion at a time, instead of jumping;
@@ -89,6 +94,7 @@ class JointGuard:
     _target_rad: np.ndarray | None = None
     _target_at_s: float = -np.inf
     _last_stamp_ns: int | None = None
+    _last_plan_ns: int | None = None
 
     # -- inputs
     def start(self, measured_rad: np.ndarray) -> None:
@@ -100,10 +106,10 @@ class JointGuard:
         self.mode = "idle"
 
     def command(self, q_rad: np.ndarray, now_s: float, *, stamp_ns: int | None = None,
-                stamp_age_s: float | None = None) -> str | None:
+                stamp_age_s: float | None = None, plan_stamp_ns: int | None = None) -> str | None:
         """Offer a new target that arrived at ``now_s`` (this clock), stamped ``stamp_ns`` by its
-        sender, which is ``stamp_age_s`` old by this host's wall clock. None if taken, else why
-        not (also counted)."""
+        sender, which is ``stamp_age_s`` old by this host's wall clock, and planned at
+        ``plan_stamp_ns`` (the sender's clock). None if taken, else why not (also counted)."""
         q = np.asarray(q_rad, dtype=np.float64)
         if q.shape != (self.limits.n,):
             return self._reject("shape")
@@ -121,10 +127,13 @@ class JointGuard:
             self._last_stamp_ns = stamp_ns
         if np.any(q < self.limits.lower_rad) or np.any(q > self.limits.upper_rad):
             self.clamped["limit"] = self.clamped.get("limit", 0) + 1
-        if self._target_rad is not None and now_s > self._target_at_s:
-            speed = np.abs(q - self._target_rad) / (now_s - self._target_at_s)
-            if np.any(speed > 1.05 * self.limits.v_max_rad_s):
+        if self._target_rad is not None:
+            interval_s = now_s - self._target_at_s
+            if plan_stamp_ns is not None and self._last_plan_ns is not None and plan_stamp_ns > self._last_plan_ns:
+                interval_s = (plan_stamp_ns - self._last_plan_ns) * 1e-9
+            if np.any(np.abs(q - self._target_rad) > 1.05 * self.limits.v_max_rad_s * max(interval_s, 0.0)):
                 self.clamped["speed"] = self.clamped.get("speed", 0) + 1
+        self._last_plan_ns = plan_stamp_ns
         self._target_rad = q.copy()
         self._target_at_s = now_s
         return None

@@ -171,7 +171,8 @@ class RobotDriver(Service[RobotDriverConfig]):
                 now_ns = time.time_ns()
                 waited_s = max(0.0, (now_ns - received.received_ns) * 1e-9)  # since it arrived
                 reason = "side_mismatch" if msg.side != side else guard.command(
-                    q, now_s - waited_s, stamp_ns=msg.stamp_ns, stamp_age_s=(now_ns - msg.stamp_ns) * 1e-9)
+                    q, now_s - waited_s, stamp_ns=msg.stamp_ns, stamp_age_s=(now_ns - msg.stamp_ns) * 1e-9,
+                    plan_stamp_ns=msg.plan_stamp_ns or None)
                 if reason is not None:
                     self._rejected(key, reason)
                 else:
