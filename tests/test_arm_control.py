@@ -583,6 +583,10 @@ def test_the_filter_stops_the_hands_at_their_margin(arms) -> None:  # type: igno
     assert min(hand_m) >= s.hand_margin_m and hand_m[-1] < s.hand_margin_m + 0.002
     assert log["left"][-1].pos_err_m > 0.03  # held short of the target
     assert log["right"][-1].pos_err_m < 0.02  # the other hand kept (about) its place
+    # each step shortened there says which check refused the whole of it (counted so by the service)
+    refused = {st.refused_by for st in log["left"] if st.backoff < 1.0}
+    assert refused == {"hand"}, refused
+    assert all(st.refused_by is None for st in log["left"] if st.backoff == 1.0)
 
 
 # ----------------------------------------------------------------------------- teleop

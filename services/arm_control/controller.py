@@ -150,6 +150,8 @@ class ArmStep:
     rot_err_rad: float
     rejected_solution: bool = False
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: the check that refused the solver's whole step (self, other, env, hand, sigma), None if none did
+    refused_by: str | None = None
 
 
 class ArmController:
@@ -194,16 +196,22 @@ class ArmController:
         return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J), m.hand_m), m.active, m.T_world_ee
 
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
+        return self._refusal(c, c_prev) is None
+
+    def _refusal(self, c: Checks, c_prev: Checks) -> str | None:
+        """The first check that refuses ``c`` after ``c_prev``, or None."""
         s = self.config.safety
         eps = 1e-9
-        for now, before, floor in ((c.self_m, c_prev.self_m, s.margin_m), (c.other_m, c_prev.other_m, s.margin_m),
-                                   (c.env_m, c_prev.env_m, s.env_margin_m), (c.hand_m, c_prev.hand_m, s.hand_margin_m)):
+        for name, now, before, floor in (("self", c.self_m, c_prev.self_m, s.margin_m),
+                                         ("other", c.other_m, c_prev.other_m, s.margin_m),
+                                         ("env", c.env_m, c_prev.env_m, s.env_margin_m),
+                                         ("hand", c.hand_m, c_prev.hand_m, s.hand_margin_m)):
             if not (now >= floor or now >= before - eps):  # below the floor and not improving (or NaN)
-                return False
+                return name
         if self.config.terms.singularity and not (
                 c.sigma_min >= s.sigma_floor or c.sigma_min >= c_prev.sigma_min - eps):
-            return False
-        return True
+            return "sigma"
+        return None
 
     def _tick_s(self, dt_s: float) -> float:
         """The time a step may use: since the last command, capped at ``dt_max_s``."""
@@ -258,13 +266,15 @@ class ArmController:
             q_sol = q0
         q_sol = np.clip(q_sol, lo, hi)  # the solver honours bounds to its tolerance: make it exact
         kept, q_cmd, c_cmd, active, T_cmd = 0.0, q0, None, 0, T_prev
-        t = 1.0
+        t, refused_by = 1.0, None
         for _ in range(s.filter_steps):
             q_try = np.clip(q_prev + t * (q_sol - q_prev), lo, hi)
             c_try, act, T_try = self._checks(q_try, other_fine)
-            if self._acceptable(c_try, c_prev):
+            refusal = self._refusal(c_try, c_prev)
+            if refusal is None:
                 kept, q_cmd, c_cmd, active, T_cmd = t, q_try, c_try, act, T_try
                 break
+            refused_by = refused_by or refusal
             t *= 0.5
         if c_cmd is None:  # nothing along the step passed: hold (q0 is q_prev clipped into the bounds)
             c_cmd, active, T_cmd = self._checks(q0, other_fine)
@@ -272,7 +282,8 @@ class ArmController:
                 q_cmd, c_cmd, active, T_cmd = q_prev.copy(), c_prev, active_prev, T_prev
         pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
         rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
-        return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected)
+        return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected,
+                       refused_by=refused_by)
 
     def step_joints(self, q_prev: np.ndarray, q_target: np.ndarray, *, dt_s: float,
                     q_other: np.ndarray | None = None) -> ArmStep:

@@ -260,6 +260,7 @@ class ArmControl(Service[ArmControlConfig]):
                     self.counters.inc(per_side(s, Count.REJECTED_SOLUTION))
                 if step.backoff < 1.0:
                     self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
+                    self.counters.inc(f"{s}/{Count.SAFETY_BACKOFF}_by/{step.refused_by}")  # which check
                 sf = self.config.safety
                 if out.startup[s] and step.pos_err_m < sf.reached_pos_m and step.rot_err_rad < sf.reached_rot_rad:
                     with self._lock:

@@ -26,7 +26,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -101,6 +101,8 @@ class TrialResult:
     recording: str = ""
     #: the policy system: policy-runner's inference time, p50 and p99 over its last 512 inferences
     inference_ms: tuple[float, float] | None = None
+    #: the back-offs by the check that refused the solver's step (self, other, env, hand, sigma), both arms
+    backoffs_by: dict[str, int] = field(default_factory=dict)
 
 
 class _Trace:
@@ -138,6 +140,17 @@ class _Trace:
                 sum(arm.counters.get(per_side(s, n), 0) for s in SIDES)
                 for n in (ArmControlCounter.HOLD, ArmControlCounter.SAFETY_BACKOFF))
             return np.array([clamped, holds, backoffs], dtype=np.int64)
+
+    def backoffs_by(self) -> Counter[str]:
+        """arm-control's back-offs so far by the check that refused, both arms together."""
+        tag = f"/{ArmControlCounter.SAFETY_BACKOFF}_by/"
+        out: Counter[str] = Counter()
+        with self.lock:
+            arm = self.stats.get("arm-control")
+            for name, n in ({} if arm is None else arm.counters).items():
+                if tag in name:
+                    out[name.split(tag, 1)[1]] += int(n)
+        return out
 
 
 Q = TypeVar("Q", bound=Message)
@@ -253,7 +266,7 @@ class Pipeline:
                       EpisodeRequest(action="start", task=task.name, operator=f"scripted ({self.system})",
                                      notes=f"seed {seed}", init_mode=task.init_mode),
                       timeout_s=RECORDER_TIMEOUT_S)
-        counts0 = self.trace.safety_counts()
+        counts0, by0 = self.trace.safety_counts(), self.trace.backoffs_by()
         self.trace.reset()
         t0 = time.monotonic()
         if self.system == "policy":  # the policy drives from here, the operator's hands at rest
@@ -292,6 +305,7 @@ class Pipeline:
         # CPU, which starves the simulated Vision Pro's stream, and arm-control then holds (every
         # hold in the tables before this was one of these, after its episode had ended).
         clamped, holds, backoffs = (int(n) for n in self.trace.safety_counts() - counts0)
+        backoffs_by = dict(self.trace.backoffs_by() - by0)
         with self.trace.lock:
             q = {s: list(v) for s, v in self.trace.q.items()}
             runner = self.trace.stats.get("policy-runner")
@@ -301,7 +315,7 @@ class Pipeline:
         row = episode_row(Path(status.path))
         return TrialResult(task.name, self.system, seed, success, success_t, row.duration_s, row.ep_len,
                            row.delta_qpos_rad, clamped, holds, backoffs, min_clearance_m(q, robot=self.robot),
-                           list(op.step_log), status.path, inference_ms)
+                           list(op.step_log), status.path, inference_ms, backoffs_by)
 
 
 @functools.cache
@@ -334,8 +348,13 @@ def run(tasks: list[str], trials: int, seed: int, systems: list[str], out_dir: P
                         f"{f' in {r.time_s:.1f} s' if r.time_s is not None else ''}; "
                         f"ΔQpos {r.delta_qpos_rad * 1e3:.1f} mrad,"
                         f" clamped {r.clamped}, holds {r.holds}, min sphere {r.min_sphere_m * 1e3:.0f} mm"
-                        f" (last step: {r.steps[-1][0] if r.steps else '-'})")
+                        + (f", back-offs {r.backoffs} (by {_by(r.backoffs_by)})" if r.backoffs else "")
+                        + f" (last step: {r.steps[-1][0] if r.steps else '-'})")
     return results
+
+
+def _by(counts: dict[str, int]) -> str:
+    return ", ".join(f"{check} {n}" for check, n in sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
 def table(results: list[TrialResult]) -> list[dict[str, Any]]:
