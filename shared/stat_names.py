@@ -10,6 +10,7 @@ the like) stay plain strings in that service.
 from __future__ import annotations
 
 from enum import StrEnum
+from typing import Literal, get_args
 
 from bunny.messages import Side
 
@@ -42,6 +43,16 @@ class ArmControlCounter(StrEnum):
     STALE_POLICY_TARGET = "rejected/stale_policy_target"  # a policy target from too old an observation
     REJECTED_POLICY_TARGET = "rejected/policy_target"  # a policy target not finite or of the wrong size
     POLICY_CLIPPED = "policy/clipped"  # a policy target outside the joint range or this tick's speed
+
+
+#: arm-control's safety-filter checks, by which a shortened step says what refused it.
+SafetyCheck = Literal["self", "other", "env", "hand", "sigma"]
+SAFETY_CHECKS: tuple[SafetyCheck, ...] = get_args(SafetyCheck)
+
+
+def safety_backoff_by(side: Side, check: SafetyCheck) -> str:
+    """arm-control's per-side count of back-offs whose whole step ``check`` refused."""
+    return f"{side}/{ArmControlCounter.SAFETY_BACKOFF}_by/{check}"
 
 
 class ArmControlGauge(StrEnum):

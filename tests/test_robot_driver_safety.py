@@ -64,7 +64,6 @@ def test_every_step_respects_the_velocity_cap_and_the_joint_limits() -> None:
         prev = q
 
 
-
 def test_a_command_counts_as_too_fast_on_its_senders_plan_timeline_not_on_its_arrival() -> None:
     """A plan at 0.85 v_max, one command per 12.5 ms, arriving in bunches (two 1 ms apart, then a
     24 ms gap): judged by its plan stamps none is too fast; the same arrivals without plan stamps
@@ -82,6 +81,7 @@ def test_a_command_counts_as_too_fast_on_its_senders_plan_timeline_not_on_its_ar
     assert speed_clamps(step, plan_stamps=True) == 0
     assert speed_clamps(step, plan_stamps=False) == 20  # every second one
     assert speed_clamps(1.2 * V_MAX * plan_dt_s, plan_stamps=True) == 39
+
 
 def test_stale_commands_hold_the_last_applied_target_and_resume_with_a_ramp() -> None:
     g = started(timeout_s=0.1)

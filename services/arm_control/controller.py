@@ -26,6 +26,7 @@ from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.robots.robotfile import load_robot
 from bunny.robots.spheres import STRUCTURAL_PAIR_M
 from bunny.service import DEFAULT_ROBOT
+from bunny.stat_names import SafetyCheck
 
 from .checks import Measure
 from .config import ArmControlConfig, SolverConfig, Terms
@@ -150,8 +151,8 @@ class ArmStep:
     rot_err_rad: float
     rejected_solution: bool = False
     notes: tuple[str, ...] = field(default_factory=tuple)
-    #: the check that refused the solver's whole step (self, other, env, hand, sigma), None if none did
-    refused_by: str | None = None
+    #: the check that refused the solver's whole step, None if none did
+    refused_by: SafetyCheck | None = None
 
 
 class ArmController:
@@ -198,14 +199,16 @@ class ArmController:
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
         return self._refusal(c, c_prev) is None
 
-    def _refusal(self, c: Checks, c_prev: Checks) -> str | None:
+    def _refusal(self, c: Checks, c_prev: Checks) -> SafetyCheck | None:
         """The first check that refuses ``c`` after ``c_prev``, or None."""
         s = self.config.safety
         eps = 1e-9
-        for name, now, before, floor in (("self", c.self_m, c_prev.self_m, s.margin_m),
-                                         ("other", c.other_m, c_prev.other_m, s.margin_m),
-                                         ("env", c.env_m, c_prev.env_m, s.env_margin_m),
-                                         ("hand", c.hand_m, c_prev.hand_m, s.hand_margin_m)):
+        checks: tuple[tuple[SafetyCheck, float, float, float], ...] = (
+            ("self", c.self_m, c_prev.self_m, s.margin_m),
+            ("other", c.other_m, c_prev.other_m, s.margin_m),
+            ("env", c.env_m, c_prev.env_m, s.env_margin_m),
+            ("hand", c.hand_m, c_prev.hand_m, s.hand_margin_m))
+        for name, now, before, floor in checks:
             if not (now >= floor or now >= before - eps):  # below the floor and not improving (or NaN)
                 return name
         if self.config.terms.singularity and not (
@@ -266,7 +269,7 @@ class ArmController:
             q_sol = q0
         q_sol = np.clip(q_sol, lo, hi)  # the solver honours bounds to its tolerance: make it exact
         kept, q_cmd, c_cmd, active, T_cmd = 0.0, q0, None, 0, T_prev
-        t, refused_by = 1.0, None
+        t, refused_by = 1.0, None  # (the first refusal is the whole step's)
         for _ in range(s.filter_steps):
             q_try = np.clip(q_prev + t * (q_sol - q_prev), lo, hi)
             c_try, act, T_try = self._checks(q_try, other_fine)

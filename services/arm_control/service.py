@@ -34,7 +34,7 @@ from bunny.messages import (
 from bunny.service import Service, main
 from bunny.stat_names import ArmControlCounter as Count
 from bunny.stat_names import ArmControlGauge as Gauge
-from bunny.stat_names import per_side
+from bunny.stat_names import per_side, safety_backoff_by
 from bunny_services.arm_control.config import ArmControlConfig
 from bunny_services.arm_control.controller import ArmController, ArmStep
 from bunny_services.arm_control.teleop import TeleopMapper
@@ -260,7 +260,8 @@ class ArmControl(Service[ArmControlConfig]):
                     self.counters.inc(per_side(s, Count.REJECTED_SOLUTION))
                 if step.backoff < 1.0:
                     self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
-                    self.counters.inc(f"{s}/{Count.SAFETY_BACKOFF}_by/{step.refused_by}")  # which check
+                    if step.refused_by is not None:
+                        self.counters.inc(safety_backoff_by(s, step.refused_by))
                 sf = self.config.safety
                 if out.startup[s] and step.pos_err_m < sf.reached_pos_m and step.rot_err_rad < sf.reached_rot_rad:
                     with self._lock:

@@ -16,6 +16,7 @@ import numpy as np
 
 from bunny.frames import mano21, operator_keypoints
 from bunny.messages import HandPose
+from bunny.robots.robotfile import inset_range
 
 from .config import CouplingLaw, HandSpec, SolverSpec, Variant
 from .filters import LowPass, limit_step
@@ -46,9 +47,8 @@ class HandChannel:
         self.retargeter = VectorRetargeter(spec, urdf, variant=variant, coupling=coupling, solver=solver)
         self.max_keypoint_m = max_keypoint_m
         self._lowpass = LowPass(spec.filter.alpha)
-        lo, hi, inset = self.retargeter.active_lower, self.retargeter.active_upper, spec.filter.limit_inset_rad
-        mid = 0.5 * (lo + hi)
-        self._lower, self._upper = np.minimum(lo + inset, mid), np.maximum(hi - inset, mid)
+        self._lower, self._upper = inset_range(self.retargeter.active_lower, self.retargeter.active_upper,
+                                               spec.filter.limit_inset_rad)
         # Before the first frame the hand is assumed at its neutral (open) pose: the first
         # commands ramp from there under the speed limit.
         self._q_cmd = np.clip(np.zeros(len(spec.active_joints)), self._lower, self._upper)

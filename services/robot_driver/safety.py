@@ -37,6 +37,7 @@ from typing import Literal
 import numpy as np
 
 from bunny.messages import Side
+from bunny.robots.robotfile import inset_range
 
 Mode = Literal["idle", "soft_start", "tracking", "holding", "estopped"]
 Part = Literal["arm", "hand"]
@@ -63,9 +64,7 @@ class JointLimits:
 
     def shrunk(self, margin_rad: float) -> JointLimits:
         """The range ``margin_rad`` inside each end (never past the middle)."""
-        mid = 0.5 * (self.lower_rad + self.upper_rad)
-        return JointLimits(np.minimum(self.lower_rad + margin_rad, mid),
-                           np.maximum(self.upper_rad - margin_rad, mid), self.v_max_rad_s)
+        return JointLimits(*inset_range(self.lower_rad, self.upper_rad, margin_rad), self.v_max_rad_s)
 
 
 @dataclass(frozen=True)

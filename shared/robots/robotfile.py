@@ -460,6 +460,13 @@ class JointLimits:
     velocity_rad_s: float
 
 
+def inset_range(lower_rad: np.ndarray, upper_rad: np.ndarray, margin_rad: float) -> tuple[np.ndarray, np.ndarray]:
+    """The range ``margin_rad`` inside each end, never past the middle: the robot-driver's applied
+    range (its ``limit_margin_rad``), and so the range a command keeps to for the driver to clamp none."""
+    mid = 0.5 * (lower_rad + upper_rad)
+    return np.minimum(lower_rad + margin_rad, mid), np.maximum(upper_rad - margin_rad, mid)
+
+
 @dataclass(frozen=True)
 class Part:
     """An arm or a hand with its URDF read and its tables resolved."""

@@ -54,7 +54,7 @@ from bunny.messages import (
 from bunny.robots.clearance import ArmHandQ, Clearance
 from bunny.robots.robotfile import load_robot
 from bunny.service import DEFAULT_ROBOT
-from bunny.stat_names import ArmControlCounter, is_arm_clamp, per_side
+from bunny.stat_names import SAFETY_CHECKS, ArmControlCounter, is_arm_clamp, per_side, safety_backoff_by
 from bunny_services.registry import PIPELINE
 from bunny_services.tools.episodes.report import episode_row
 from bunny_services.tools.testing import free_tcp_port
@@ -143,14 +143,11 @@ class _Trace:
 
     def backoffs_by(self) -> Counter[str]:
         """arm-control's back-offs so far by the check that refused, both arms together."""
-        tag = f"/{ArmControlCounter.SAFETY_BACKOFF}_by/"
-        out: Counter[str] = Counter()
         with self.lock:
             arm = self.stats.get("arm-control")
-            for name, n in ({} if arm is None else arm.counters).items():
-                if tag in name:
-                    out[name.split(tag, 1)[1]] += int(n)
-        return out
+            counters = {} if arm is None else arm.counters
+            return Counter({check: int(sum(counters.get(safety_backoff_by(s, check), 0) for s in SIDES))
+                            for check in SAFETY_CHECKS})
 
 
 Q = TypeVar("Q", bound=Message)
