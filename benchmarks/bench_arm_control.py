@@ -54,15 +54,16 @@ def trajectory(ctl: dict[str, ArmController], ticks: int) -> dict[str, list[np.n
     return out
 
 
-def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, list]]:
+def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                      dict[str, list]]:
     cfg = ArmControlConfig.model_validate({"terms": row, "solver": solver})
     ctl = {s: ArmController(s, cfg) for s in ("left", "right")}
-    if cfg.solver.codegen and not all(c.solver.compiled and c.measure.compiled for c in ctl.values()):
+    if cfg.solver.codegen and not all(c.compiled and c.measure.compiled for c in ctl.values()):
         raise SystemExit(f"{cfg.solver.kind} compiled: the library did not build (no C compiler?): "
                          "not timing the uncompiled solver under its name")
     targets = trajectory(ctl, ticks)
     q = {s: Q_HOME.copy() for s in ctl}
-    solve_ms, step_ms, err, iters = [], [], [], []
+    solve_ms, step_ms, err, iters, hinge = [], [], [], [], []
     for k in range(ticks):
         for s, o in (("left", "right"), ("right", "left")):
             t0 = time.perf_counter()
@@ -72,8 +73,10 @@ def run(row: dict, solver: dict, ticks: int) -> tuple[np.ndarray, np.ndarray, np
                 solve_ms.append(st.solve.solve_s * 1e3 if st.solve else np.nan)
                 err.append(st.pos_err_m)
                 iters.append(st.solve.iterations if st.solve else np.nan)
+                hinge.append(st.hands_hinge)
             q[s] = st.q_rad
-    return np.array(solve_ms), np.array(step_ms), np.array(err), np.array(iters, float), targets
+    return (np.array(solve_ms), np.array(step_ms), np.array(err), np.array(iters, float), np.array(hinge),
+            targets)
 
 
 def dls_ik(kin, targets: list[np.ndarray]) -> np.ndarray:  # type: ignore[no-untyped-def]
@@ -140,9 +143,15 @@ def main() -> None:
     ap.add_argument("--rows", default=",".join(ROWS), help="comma-separated row names")
     ap.add_argument("--ipopt-opt", action="append", default=[], metavar="NAME=VALUE",
                     help="extra IPOPT option to compare settings, e.g. hessian_approximation=limited-memory")
+    ap.add_argument("--hands-hinge", choices=("near", "always"), default="near",
+                    help="the solver with the hand-to-hand hinge: where the hands are near (as served), "
+                         "or on every tick (its cost)")
     args = ap.parse_args()
+    from bunny_services.arm_control import controller as controller_mod
     from bunny_services.arm_control import solver as solver_mod
 
+    if args.hands_hinge == "always":
+        controller_mod.HANDS_NEAR_SLACK_M = float("inf")
     for kv in args.ipopt_opt:
         name, value = kv.split("=", 1)
         try:
@@ -153,16 +162,17 @@ def main() -> None:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core, like the paper
     print(f"arm-control, left arm, {args.ticks} ticks of a bimanual trajectory, one core")
     print(f"{'row':28s} {'solver':16s} {'solve p50':>10s} {'p99':>8s} {'step p50':>9s} {'p99':>8s} "
-          f"{'err p50 mm':>10s} {'err p99 mm':>10s} {'iters p50':>9s}")
+          f"{'err p50 mm':>10s} {'err p99 mm':>10s} {'iters p50':>9s} {'hands hinge':>11s}")
     targets = None
     for name in args.solvers.split(","):
         for row in args.rows.split(","):
-            solve, step, err, iters, targets = run(ROWS[row], SOLVERS[name], args.ticks)
+            solve, step, err, iters, hinge, targets = run(ROWS[row], SOLVERS[name], args.ticks)
             w = slice(30, None)  # after the warm-up
             print(f"{row:28s} {name:16s} {np.nanpercentile(solve[w], 50):10.3f} {np.nanpercentile(solve[w], 99):8.3f} "
                   f"{np.percentile(step[w], 50):9.3f} {np.percentile(step[w], 99):8.3f} "
                   f"{np.median(err[w]) * 1e3:10.2f} "
-                  f"{np.percentile(err[w], 99) * 1e3:10.2f} {np.nanmedian(iters[w]):9.0f}",
+                  f"{np.percentile(err[w], 99) * 1e3:10.2f} {np.nanmedian(iters[w]):9.0f} "
+                  f"{100 * hinge[w].mean():10.0f}%",
                   flush=True)
     assert targets is not None
     from bunny_services.arm_control.controller import arm_models

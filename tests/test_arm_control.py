@@ -11,7 +11,13 @@ import pytest
 
 from bunny.robots import ARM_JOINT_NAMES, BIMANUAL_BASE_POS_M, load_pinocchio
 from bunny_services.arm_control.config import ArmControlConfig, Teleop
-from bunny_services.arm_control.controller import ArmController, arm_models, rotation_angle
+from bunny_services.arm_control.controller import (
+    HANDS_NEAR_SLACK_M,
+    ArmController,
+    arm_models,
+    hand_spheres,
+    rotation_angle,
+)
 from bunny_services.arm_control.kinematics import ArmKinematics, load_arm_model
 from bunny_services.arm_control.teleop import Event, EventKind, TeleopMapper, WristFilter, yaw_frame
 
@@ -576,16 +582,17 @@ def test_the_two_hands_come_within_centimetres_to_pass_an_object(arms) -> None: 
     assert log["left"][-1].checks.hand_m < 0.025 and log["left"][-1].pos_err_m < 0.01
 
 
-def test_the_filter_stops_the_hands_at_their_margin(arms) -> None:  # type: ignore[no-untyped-def]
+def test_the_hands_stop_just_outside_their_margin(arms) -> None:  # type: ignore[no-untyped-def]
     log = _left_hand_rises(arms, (0.0, -0.10, 0.15))  # into the right hand
     s = arms["left"].config.safety
     hand_m = [st.checks.hand_m for st in log["left"]]
-    assert min(hand_m) >= s.hand_margin_m and hand_m[-1] < s.hand_margin_m + 0.002
+    assert min(hand_m) >= s.hand_margin_m  # the filter's floor, every tick (and _run_both's checks)
+    assert hand_m[-1] < s.hand_margin_m + s.hands_activation_m + 0.002  # the solver's hinge
     assert log["left"][-1].pos_err_m > 0.03  # held short of the target
     assert log["right"][-1].pos_err_m < 0.02  # the other hand kept (about) its place
     # each step shortened there says which check refused the whole of it (counted so by the service)
     refused = {st.refused_by for st in log["left"] if st.backoff < 1.0}
-    assert refused == {"hand"}, refused
+    assert refused <= {"hand"}, refused
     assert all(st.refused_by is None for st in log["left"] if st.backoff == 1.0)
 
 
@@ -818,6 +825,62 @@ def test_the_table_hinge_sees_the_wrist_by_its_fine_spheres(arms) -> None:  # ty
     p = pack_params(q_prev=Q_SIDE_GRASP, T_target=np.eye(4), scalars=scalars, other_spheres=None, n_other=0)
     env_cost = float(ca.Function("f", [prob.x, prob.p], [prob.f])(Q_SIDE_GRASP, p))
     assert env_cost == 0.0
+
+
+def test_the_two_hands_meet_in_the_solver_on_their_fine_spheres_from_the_hinges_activation(arms) -> None:  # type: ignore[no-untyped-def]
+    """The hand-to-hand hinge: zero beyond hand_margin + hand_activation of a fine hand sphere,
+    growing inside it; never on the coarse spheres (those would hold the hands apart)."""
+    import casadi as ca
+
+    from bunny_services.arm_control.objective import SCALAR_PARAMS, ProblemSpec, build_problem, pack_params
+
+    ctl = arms["left"]
+    models, s = ctl.models, ctl.config.safety
+    fine, _ = ctl.measure.spheres(Q_HOME)
+    tip = fine[hand_spheres(models)[0]]  # one fine sphere of this hand, in the world
+    prob = build_problem(models.fine, models.coarse, ProblemSpec("left", True, False, False, n_other=0,
+                                                                 n_other_hand=1))
+    d_act = s.hand_margin_m + s.hands_activation_m
+    scalars = dict.fromkeys(SCALAR_PARAMS, 0.0) | {"w_col": 1.0, "d_act_hands_m": d_act, "d_act_m": -1.0}
+    cost = ca.Function("f", [prob.x, prob.p], [prob.f])
+
+    def cost_with_the_other_hand_at(gap_m: float) -> float:
+        r_other = 0.01
+        other = np.r_[tip[:3] + (tip[3] + r_other + gap_m) * np.array([0.0, 0.0, 1.0]), r_other]
+        p = pack_params(q_prev=Q_HOME, T_target=np.eye(4), scalars=scalars, other_spheres=None, n_other=0,
+                        other_hand_spheres=other[None], n_other_hand=1)
+        return float(cost(Q_HOME, p))
+
+    # (other fine spheres of this hand may lie nearer the probe than the one it is placed by)
+    assert cost_with_the_other_hand_at(0.5) == 0.0
+    near, nearer = cost_with_the_other_hand_at(d_act - 0.001), cost_with_the_other_hand_at(d_act - 0.002)
+    assert near == pytest.approx(0.001**2) or 0.001**2 < near
+    assert near < nearer
+    with pytest.raises(ValueError, match="other_hand_spheres must be"):
+        pack_params(q_prev=Q_HOME, T_target=np.eye(4), scalars=scalars, other_spheres=None, n_other=0,
+                    other_hand_spheres=np.zeros((2, 4)), n_other_hand=1)
+
+
+def test_the_solver_steers_a_hand_around_the_other_instead_of_into_the_filters_floor(arms) -> None:  # type: ignore[no-untyped-def]
+    """With the hands near at a tick's start the step is solved with the hand-to-hand hinge; without
+    it (the solver blind to the other hand) the filter refuses step after step at the margin."""
+    s = arms["left"].config.safety
+    near_m = s.hand_margin_m + s.hands_activation_m + HANDS_NEAR_SLACK_M
+    log = _left_hand_rises(arms, (0.0, -0.10, 0.15))  # into the right hand; asserts safety every tick
+    refused = sum(st.refused_by == "hand" for st in log["left"])
+    hand_m = [st.checks.hand_m for st in log["left"]]
+    # (the last command's distance, with the other arm's last command: ±1 mm from the tick's own)
+    starts = list(zip(log["left"][1:], hand_m, strict=False))  # (a step, the distance it started from)
+    assert all(st.hands_hinge for st, before in starts if before < near_m - 0.001)
+    assert not any(st.hands_hinge for st, before in starts if before > near_m + 0.001)
+    assert any(st.hands_hinge for st in log["left"])
+    blind = {side: ArmController(side, fast_config()) for side in ("left", "right")}
+    for ctl in blind.values():
+        ctl.solver_hands = None
+    log_blind = _left_hand_rises(blind, (0.0, -0.10, 0.15))
+    refused_blind = sum(st.refused_by == "hand" for st in log_blind["left"])
+    assert not any(st.hands_hinge for st in log_blind["left"])
+    assert refused <= refused_blind / 4, (refused, refused_blind)
 
 
 # ----------------------------------------------------------------------------- goal speed

@@ -4,7 +4,7 @@ Cost terms (``Σ`` of squared residuals, dimensionless "cost units"):
 
     L = w_pos·|p_ee − p_t|² + w_rot·θ²  (θ: angle of R_tᵀR_ee; exactly 4·w_rot·sin²(θ/2))
       + w_smooth·|q − q_prev|²
-      + w_col·Σ_pairs max(0, d_act − d_ij)²        (self and arm-arm sphere pairs)
+      + w_col·Σ_pairs max(0, d_act − d_ij)²        (self and arm-arm sphere pairs; hand-hand on fine spheres)
       + w_env·Σ_spheres max(0, d_act_env − sdf_j)² (table, pedestal, floor; d_act_env = env_margin + env_activation)
       + w_sin·a·max(0, 1 − m(q)/λ)²                 (m = √det(JJᵀ), a = 1 iff σ_min(J(q_prev)) < s_low)
 """
@@ -58,11 +58,14 @@ class Safety(_Strict):
                             "/ sphere-obstacle [m]")
     activation_m: float = Field(default=0.05, gt=0, description="hinge starts this far beyond the margin [m]")
     # Two hands pass or hold one object: the hand's coarse cost spheres (up to 7 cm) would hold it
-    # ~12 cm from the other arm, so its hinge is shorter, none between the hands (filter: this floor).
+    # ~12 cm from the other arm, so its hinge is shorter; the two hands' hinge is on their fine
+    # spheres (the filter's) and shorter still: the solver stops the hands about where it starts.
     hand_margin_m: float = Field(default=0.015, ge=0, description="min surface distance between the two hands' "
                                  "fine spheres [m]")
     hand_activation_m: float = Field(default=0.01, gt=0, description="hinge of a hand with the other arm's links "
                                      "starts this far beyond margin_m [m]")
+    hands_activation_m: float = Field(default=0.003, gt=0, description="hinge between the two hands' fine "
+                                      "spheres starts this far beyond hand_margin_m [m]")
     # Grasping happens at the table: a wide hinge there would hold the hand centimetres above it.
     env_margin_m: float = Field(default=0.005, ge=0, description="min surface distance of any moving sphere "
                                 "to table, pedestal, floor [m]")

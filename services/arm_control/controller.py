@@ -43,6 +43,14 @@ from .solver import CODEGEN_VERSION, NlpSolver, SolveOutput
 
 #: Coarse pairs that never come closer than this are left out of the optimisation (speed).
 COARSE_NEVER_CLOSE_M = 0.2
+#: The other hand's fine spheres the hand-to-hand hinge sees: those nearest this hand at the
+#: tick's start. A tick moves a hand a few millimetres, so the nearest few are the ones a step can
+#: bring within the margin; all of them (28-46 a hand) would be ~1,000-2,000 pairs in the solver.
+HAND_HINGE_SPHERES = 8
+#: The hinge's pairs cost ~0.4 ms a solve (~1.5x the residuals): a second solver has them, used
+#: while the hands are within this much of its activation at the tick's start (two arms close
+#: at most ~2 cm a tick at v_max).
+HANDS_NEAR_SLACK_M = 0.05
 
 
 class _SharedKinematics(ArmKinematics):
@@ -88,15 +96,17 @@ _SOLVERS: dict[tuple, NlpSolver] = {}
 
 
 def get_solver(side: Side, terms: Terms, solver: SolverConfig,
-               robot: str = DEFAULT_ROBOT) -> tuple[NlpSolver, ProblemSpec]:
-    """The solver of this structure, built once per process (and compiled once per machine)."""
+               robot: str = DEFAULT_ROBOT, hands: bool = False) -> tuple[NlpSolver, ProblemSpec]:
+    """The solver of this structure, built once per process (and compiled once per machine).
+    ``hands``: with the hand-to-hand hinge (hinge collision form only)."""
     models = arm_models(side, robot)
     other = arm_models("right" if side == "left" else "left", robot)
     other_hand = () if robot == DEFAULT_ROBOT or not terms.collision else tuple(
         s.body == other.coarse.model.hand_body for s in other.coarse.model.spheres)
+    n_other_hand = min(HAND_HINGE_SPHERES, len(hand_spheres(other))) if hands and has_hands_hinge(terms) else 0
     spec = ProblemSpec(side, terms.collision, terms.environment, terms.singularity, terms.ik_form,
                        terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0,
-                       other_hand=other_hand)
+                       other_hand=other_hand, n_other_hand=n_other_hand)
     opts: dict[str, Any] = {"kind": solver.kind, "max_iter": solver.max_iter, "tol": solver.tol}
     key = (spec, solver.kind, solver.max_iter, solver.tol, solver.codegen, solver.cache_dir, robot)
     # what the compiled library depends on (CODEGEN_VERSION: the objective's form and parameters)
@@ -112,6 +122,16 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig,
                                   cache_dir=Path(solver.cache_dir) if solver.cache_dir else None,
                                   key=spec.key(models.coarse.model, extra), background=solver.background_build)
     return _SOLVERS[key], spec
+
+
+def has_hands_hinge(terms: Terms) -> bool:
+    return terms.collision and terms.collision_form == "hinge"
+
+
+def hand_spheres(models: ArmModels) -> np.ndarray:
+    """Indices of the fine spheres on the hand."""
+    m = models.fine.model
+    return np.array([i for i, s in enumerate(m.spheres) if s.body == m.hand_body], dtype=np.int64)
 
 
 @functools.cache
@@ -153,6 +173,8 @@ class ArmStep:
     notes: tuple[str, ...] = field(default_factory=tuple)
     #: the check that refused the solver's whole step, None if none did
     refused_by: SafetyCheck | None = None
+    #: solved with the hand-to-hand hinge (the hands were near at the tick's start)
+    hands_hinge: bool = False
 
 
 class ArmController:
@@ -165,6 +187,10 @@ class ArmController:
         self.dls = config.solver.kind == "dls"
         if not self.dls:
             self.solver, self.spec = get_solver(side, config.terms, config.solver, config.robot)
+            #: the same problem with the hand-to-hand hinge, for ticks that start with the hands near
+            self.solver_hands: tuple[NlpSolver, ProblemSpec] | None = (
+                get_solver(side, config.terms, config.solver, config.robot, hands=True)
+                if has_hands_hinge(config.terms) else None)
         m = self.models.fine.model
         s = config.safety
         self.q_lo = m.q_min_rad + s.limit_inset_rad
@@ -179,6 +205,27 @@ class ArmController:
                                           config.robot)
         self._act_m, self._act_env_m = s.margin_m + s.activation_m, s.env_margin_m + s.env_activation_m
         self._act_hand_m = s.margin_m + s.hand_activation_m
+        self._act_hands_m = s.hand_margin_m + s.hands_activation_m
+        self._hands_near_m = self._act_hands_m + HANDS_NEAR_SLACK_M
+        self._my_hand = hand_spheres(self.models)
+        self._other_hand = hand_spheres(arm_models("right" if side == "left" else "left", config.robot))
+
+    @property
+    def solvers(self) -> tuple[NlpSolver, ...]:
+        """Every solver a step may call (none for DLS)."""
+        if self.dls:
+            return ()
+        return (self.solver,) + ((self.solver_hands[0],) if self.solver_hands is not None else ())
+
+    @property
+    def compiled(self) -> bool:
+        """Every solver compiled (DLS: nothing to compile)."""
+        return all(s.compiled for s in self.solvers)
+
+    @property
+    def building(self) -> bool:
+        """A background build still running."""
+        return any(s.builder is not None and s.builder.is_alive() for s in self.solvers)
 
     # -- geometry of the other arm, as this arm sees it
     def other_spheres(self, q_other: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -186,6 +233,15 @@ class ArmController:
         if q_other is None:
             return None, None
         return self._other_measure.spheres(q_other)
+
+    def nearest_other_hand(self, q: np.ndarray, other_fine: np.ndarray | None, k: int) -> np.ndarray | None:
+        """(k, 4): the other hand's ``k`` fine spheres nearest this hand at ``q`` (None: no other arm)."""
+        if other_fine is None or k == 0:
+            return None
+        mine = self.measure.spheres(q)[0][self._my_hand]
+        theirs = other_fine[self._other_hand]
+        d = np.linalg.norm(mine[:, None, :3] - theirs[None, :, :3], axis=-1) - mine[:, None, 3] - theirs[None, :, 3]
+        return theirs[np.argsort(d.min(axis=0), kind="stable")[:k]]
 
     def checks(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, int]:
         c, active, _ = self._checks(q, other_fine)
@@ -253,16 +309,20 @@ class ArmController:
         scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
                    "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
                    "sin_active": float(sin_active), "d_act_m": self._act_m, "d_act_env_m": self._act_env_m,
-                   "d_act_hand_m": self._act_hand_m,
+                   "d_act_hand_m": self._act_hand_m, "d_act_hands_m": self._act_hands_m,
                    "lambda_sin": s.manipulability_lambda, "paper_pos": w.paper_pos_per_m,
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
         # (in free space only: near a hinge, a goal a few millimetres off would pull too weakly
         # to work the arm past it, and it stalled there in the pour task)
         T_goal = self._goal(T_prev, T, dt_s) if active_prev == 0 else T
+        solver, spec = (self.solver_hands if self.solver_hands is not None and c_prev.hand_m < self._hands_near_m
+                        else (self.solver, self.spec))
+        k = spec.n_other_hand
         p = pack_params(q_prev=q_prev, T_target=T_goal, scalars=scalars,
-                        other_spheres=other_coarse if self.spec.n_other else None, n_other=self.spec.n_other)
+                        other_spheres=other_coarse if spec.n_other else None, n_other=spec.n_other,
+                        other_hand_spheres=self.nearest_other_hand(q_prev, other_fine, k), n_other_hand=k)
         q0 = np.clip(q_prev, lo, hi)
-        out = self.solver.solve(q0, lo, hi, p)
+        out = solver.solve(q0, lo, hi, p)
         q_sol = out.q_rad
         rejected = not np.all(np.isfinite(q_sol))
         if rejected:
@@ -286,7 +346,7 @@ class ArmController:
         pos_err = float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3]))
         rot_err = rotation_angle(T[:3, :3].T @ T_cmd[:3, :3])
         return ArmStep(q_cmd, out, c_cmd, kept, sin_active, active, pos_err, rot_err, rejected,
-                       refused_by=refused_by)
+                       refused_by=refused_by, hands_hinge=k > 0)
 
     def step_joints(self, q_prev: np.ndarray, q_target: np.ndarray, *, dt_s: float,
                     q_other: np.ndarray | None = None) -> ArmStep:

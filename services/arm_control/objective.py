@@ -11,8 +11,11 @@ The default forms are sums of squared residuals ``L = Σ r_k(q)²`` so a Gauss-N
   (world positions given as a parameter: each arm sees the other's current command). The hand's
   coarse spheres (up to 7 cm) would hold it ~12 cm from the other arm, too far to pass or hold
   one object with the other hand: pairs of a hand with the other arm's links start at the shorter
-  ``d_act_hand``, and the two hands have no hinge (the safety filter keeps their fine spheres
-  ``hand_margin_m`` apart).
+  ``d_act_hand``, and the two hands' coarse pairs are left out. The hands meet on their fine
+  spheres instead, the ones the safety filter keeps ``hand_margin_m`` apart: this hand's against
+  the other hand's nearest few (a parameter picked per tick), from ``d_act_hands``. Without that
+  hinge the solver steered the hand into the filter's floor, which refused step after step: the
+  fitted spheres' pour stalled there ~17 s in 2 of 10 trials.
 - environment: ``r_j = √w_env max(0, d_act_env − sdf(c_j) + r_j)`` for boxes (table, pedestal) and the floor
   (the fine spheres of the hand and the wrist, :func:`near_table_bodies`; the coarse ones elsewhere).
 - singularity: ``r = √w_sin · a · max(0, 1 − m(q)/λ)``, ``m = √det(JJᵀ)``; ``a`` ∈ {0, 1} is set per
@@ -55,7 +58,7 @@ def near_table_bodies(model: ArmModel) -> tuple[str, str]:
 #: Names of the scalar parameters, in order, after q_prev (joints), p_t (3), R_t (9, column-major).
 SCALAR_PARAMS = ("w_pos", "w_rot", "w_smooth", "w_col", "w_env", "w_sin", "sin_active",
                  "d_act_m", "d_act_env_m", "lambda_sin", "paper_pos", "paper_rot", "paper_col", "paper_eps",
-                 "d_act_hand_m")
+                 "d_act_hand_m", "d_act_hands_m")
 
 
 @dataclass(frozen=True)
@@ -72,10 +75,13 @@ class ProblemSpec:
     #: Which of those are on its hand (empty: the other arm's layout is this arm's, as the project's
     #: robot's; a robot file's left and right hands are fitted apart).
     other_hand: tuple[bool, ...] = ()
+    #: The other hand's fine spheres seen as parameters (the hand-to-hand hinge; 0: none).
+    n_other_hand: int = 0
 
     def key(self, model: ArmModel, extra: dict | None = None) -> str:
         """Hash of the spec, the model numbers and solver options: the cache key."""
-        fields = {k: v for k, v in asdict(self).items() if k != "other_hand" or v}  # (keys from before it)
+        fields = {k: v for k, v in asdict(self).items()
+                  if k not in ("other_hand", "n_other_hand") or v}  # (keys from before them)
         h = hashlib.sha256(json.dumps({**fields, **(extra or {})}, sort_keys=True).encode())
         hash_model(h, model)
         return h.hexdigest()[:16]
@@ -132,7 +138,8 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
     R_t = ca.reshape(ca.SX.sym("R_t", 9), 3, 3)
     sc = {n: ca.SX.sym(n) for n in SCALAR_PARAMS}
     other = ca.SX.sym("other", 4, spec.n_other) if spec.n_other else ca.SX(4, 0)  # rows x, y, z, r
-    p = ca.vertcat(q_prev, p_t, ca.vec(R_t), *sc.values(), ca.vec(other))
+    hands_other = ca.SX.sym("hands_other", 4, spec.n_other_hand) if spec.n_other_hand else ca.SX(4, 0)
+    p = ca.vertcat(q_prev, p_t, ca.vec(R_t), *sc.values(), ca.vec(other), ca.vec(hands_other))
 
     res: list[ca.SX] = []
     scalar = ca.SX(0)
@@ -168,6 +175,12 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
             res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_m"] - d))
             if hand_dists:
                 res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hand_m"] - ca.vertcat(*hand_dists)))
+            if spec.n_other_hand:  # this hand's fine spheres against the other hand's given ones
+                Cf, rf = kin.sphere_centers, kin.radii_m
+                mine = [i for i, s in enumerate(kin.model.spheres) if s.body == kin.model.hand_body]
+                d_hands = [ca.norm_2(Cf[:, i] - hands_other[:3, j]) - rf[i] - hands_other[3, j]
+                         for i in mine for j in range(spec.n_other_hand)]
+                res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hands_m"] - ca.vertcat(*d_hands)))
         else:
             scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
     if spec.environment:
@@ -196,18 +209,24 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
 
 
 def pack_params(*, q_prev: np.ndarray, T_target: np.ndarray, scalars: dict[str, float],
-                other_spheres: np.ndarray | None, n_other: int) -> np.ndarray:
-    """The parameter vector of :func:`build_problem`; ``other_spheres`` (n_other, 4): x, y, z, r
-    in the world (None: far away, i.e. no other arm)."""
+                other_spheres: np.ndarray | None, n_other: int,
+                other_hand_spheres: np.ndarray | None = None, n_other_hand: int = 0) -> np.ndarray:
+    """The parameter vector of :func:`build_problem`; ``other_spheres`` (n_other, 4) and
+    ``other_hand_spheres`` (n_other_hand, 4): x, y, z, r in the world (None: far away, i.e. no
+    other arm)."""
     missing = set(SCALAR_PARAMS) - scalars.keys()
     if missing:
         raise ValueError(f"missing scalar parameters: {sorted(missing)}")
-    if other_spheres is None:
-        other = np.zeros((4, n_other))
-        other[2] = 1e3  # a kilometre up: no pair is active
-    else:
-        other = np.asarray(other_spheres, float).T
-    if other.shape != (4, n_other):
-        raise ValueError(f"other_spheres must be ({n_other}, 4), got {other.T.shape}")
+    blocks = []
+    for name, spheres, n in (("other_spheres", other_spheres, n_other),
+                             ("other_hand_spheres", other_hand_spheres, n_other_hand)):
+        if spheres is None:
+            block = np.zeros((4, n))
+            block[2] = 1e3  # a kilometre up: no pair is active
+        else:
+            block = np.asarray(spheres, float).T
+        if block.shape != (4, n):
+            raise ValueError(f"{name} must be ({n}, 4), got {block.T.shape}")
+        blocks.append(block.ravel(order="F"))
     return np.concatenate([q_prev, T_target[:3, 3], T_target[:3, :3].ravel(order="F"),
-                           [scalars[n] for n in SCALAR_PARAMS], other.ravel(order="F")])
+                           [scalars[n] for n in SCALAR_PARAMS], *blocks])

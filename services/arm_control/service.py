@@ -281,9 +281,8 @@ class ArmControl(Service[ArmControlConfig]):
                                "source_policy": float(self.source == "policy")}
         for s in SIDES:
             ctl = self.controllers[s]
-            g[per_side(s, Gauge.SOLVER_COMPILED)] = float(ctl.dls or ctl.solver.compiled)
-            g[per_side(s, Gauge.SOLVER_BUILDING)] = float(not ctl.dls and ctl.solver.builder is not None
-                                                          and ctl.solver.builder.is_alive())
+            g[per_side(s, Gauge.SOLVER_COMPILED)] = float(ctl.compiled)
+            g[per_side(s, Gauge.SOLVER_BUILDING)] = float(ctl.building)
             ms = np.asarray(self._solve_ms[s], float)
             if ms.size:
                 g[per_side(s, Gauge.SOLVE_MS_P50)] = float(np.percentile(ms, 50))

@@ -54,7 +54,14 @@ from bunny.messages import (
 from bunny.robots.clearance import ArmHandQ, Clearance
 from bunny.robots.robotfile import load_robot
 from bunny.service import DEFAULT_ROBOT
-from bunny.stat_names import SAFETY_CHECKS, ArmControlCounter, is_arm_clamp, per_side, safety_backoff_by
+from bunny.stat_names import (
+    SAFETY_CHECKS,
+    ArmControlCounter,
+    ArmControlGauge,
+    is_arm_clamp,
+    per_side,
+    safety_backoff_by,
+)
 from bunny_services.registry import PIPELINE
 from bunny_services.tools.episodes.report import episode_row
 from bunny_services.tools.testing import free_tcp_port
@@ -80,6 +87,8 @@ SYSTEMS: dict[str, dict[str, tuple[str, ...]]] = {
 SERVICES = tuple(n for n in PIPELINE if n != "haptics-driver")  # the task suite has no gloves
 POLICY_NAME = "eval-policy"  # the name policy-runner drives under in the suite
 ENGAGE_WAIT_S = 2.2  # arm-control engages after the hands held still 1 s
+#: Services up and arm-control's compiled solvers built: ~10 min of gcc on 2 cores for a robot not in the cache.
+START_TIMEOUT_S = 1200.0
 RECORDER_TIMEOUT_S = 60.0  # episode start/stop requests
 
 
@@ -140,6 +149,14 @@ class _Trace:
                 sum(arm.counters.get(per_side(s, n), 0) for s in SIDES)
                 for n in (ArmControlCounter.HOLD, ArmControlCounter.SAFETY_BACKOFF))
             return np.array([clamped, holds, backoffs], dtype=np.int64)
+
+    def solvers_building(self) -> bool:
+        """arm-control still builds a compiled solver in the background (the uncompiled one serves
+        meanwhile: minutes of slower ticks that no trial should be timed on)."""
+        with self.lock:
+            arm = self.stats.get("arm-control")
+            return arm is not None and any(arm.gauges.get(per_side(s, ArmControlGauge.SOLVER_BUILDING), 0.0) > 0
+                                           for s in SIDES)
 
     def backoffs_by(self) -> Counter[str]:
         """arm-control's back-offs so far by the check that refused, both arms together."""
@@ -210,12 +227,20 @@ class Pipeline:
             self.bus.subscribe(keys.ALL_STATS, self.trace.on_stats)
             for side in SIDES:
                 self.bus.subscribe(keys.JOINT_STATE(side=side), self.trace.on_state)
-            deadline = time.monotonic() + 300  # a first run compiles arm-control's solvers
+            deadline = time.monotonic() + START_TIMEOUT_S  # a first run compiles arm-control's solvers
             wanted = set(self.services) - {"router"}
-            while not wanted <= alive or not wanted <= self.trace.services() or self.world() is None:
+            said = False
+            while (not wanted <= alive or not wanted <= self.trace.services() or self.world() is None
+                   or self.trace.solvers_building()):
                 if time.monotonic() > deadline:
                     missing = (wanted - alive) | (wanted - self.trace.services())
-                    raise EvalError(f"services not up after 300 s: missing {sorted(missing)}")
+                    if not missing:
+                        raise EvalError(f"arm-control's solvers still building after {START_TIMEOUT_S:.0f} s")
+                    raise EvalError(f"services not up after {START_TIMEOUT_S:.0f} s: missing {sorted(missing)}")
+                if not said and self.trace.solvers_building():
+                    print("waiting for arm-control's compiled solvers (a first run builds them: minutes)",
+                          file=sys.stderr, flush=True)
+                    said = True
                 self.supervisor.poll()
                 if looping := self.supervisor.crash_loops():  # it will not come up: say why now
                     raise EvalError("; ".join(f"{name} fails at start: {error}" for name, error in looping.items()))
