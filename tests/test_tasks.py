@@ -281,3 +281,18 @@ def test_bunny_eval_runs_one_trial_through_the_pipeline_and_records_it(tmp_path:
     assert summary is not None
     topics = {c.topic for c in summary.channels.values()}
     assert {"/bunny/sim/scene", "/bunny/vision/hands", "/bunny/robot/left/applied/arm"} <= topics
+
+
+def test_set_for_adds_a_setting_on_top_of_each_systems_own(tmp_path: Path) -> None:
+    """``bunny eval --set-for``: compare one setting side by side; the system's own settings stay
+    and the added one comes after them (the last of a key wins)."""
+    from bunny_services.tools.eval.evaluate import Pipeline, parse_sets
+
+    sets = parse_sets(["arm-control:safety.plan_speed_fraction=0.9"])
+    for system in ("ours", "baseline"):
+        pipe = Pipeline(system, tmp_path, codegen=False, extra_sets=sets)
+        (arm,) = [c.spec.command for c in pipe.supervisor._children if c.spec.name == "arm-control"]
+        values = [a for a in arm if a.startswith("safety.plan_speed_fraction=")]
+        assert values[-1] == "safety.plan_speed_fraction=0.9"
+        assert ("safety.plan_speed_fraction=1" in values) == (system == "baseline")  # its own, still there
+        assert any(a == "solver.kind=dls" for a in arm) == (system == "baseline")

@@ -65,7 +65,7 @@ from bunny.stat_names import (
 from bunny_services.registry import PIPELINE
 from bunny_services.tools.episodes.report import episode_row
 from bunny_services.tools.testing import free_tcp_port
-from bunny_services.tools.up import RestartPolicy, Supervisor, robot_arg, stack
+from bunny_services.tools.up import RestartPolicy, Supervisor, parse_sets, robot_arg, stack
 from bunny_services.tools.visionpro_sim.config import SimulatorConfig
 from bunny_services.tools.visionpro_sim.scripts import Script
 from bunny_services.tools.visionpro_sim.simulator import ScriptedSource, Simulator
@@ -178,7 +178,8 @@ class Pipeline:
     """The services of one system as processes, the operator behind a simulated Vision Pro."""
 
     def __init__(self, system: str, out_dir: Path, *, codegen: bool, robot: str | None = None,
-                 policy: str | None = None, policy_python: str | None = None) -> None:
+                 policy: str | None = None, policy_python: str | None = None,
+                 extra_sets: dict[str, list[str]] | None = None) -> None:
         if system == "policy" and not policy:
             raise EvalError("the policy system needs --policy (a LeRobot checkpoint directory or module:attribute)")
         self.system = system
@@ -202,6 +203,8 @@ class Pipeline:
             self.services = (*SERVICES, "policy-runner")
             sets["policy-runner"] = [f"policy={policy}", "start=false", f"name={POLICY_NAME}",
                                      *([f"policy_python={policy_python}"] if policy_python else [])]
+        for name, items in (extra_sets or {}).items():  # --set-for: on top of the system's own
+            sets.setdefault(name, []).extend(items)
         quiet = {name: ["log_level=warning", *sets.get(name, [])] for name in self.services}  # warnings and errors
         self.supervisor = Supervisor(stack(self.endpoint, self.services, router=True, sets=quiet, robot=robot),
                                      RestartPolicy(initial_s=0.5, max_s=2.0))
@@ -355,13 +358,13 @@ def min_clearance_m(q: dict[Side, list[ArmHandQ]], every: int = 4, robot: str | 
 # ---------------------------------------------------------------------------- the suite
 def run(tasks: list[str], trials: int, seed: int, systems: list[str], out_dir: Path, *,
         codegen: bool = True, quiet: bool = False, robot: str | None = None, policy: str | None = None,
-        policy_python: str | None = None) -> list[TrialResult]:
+        policy_python: str | None = None, sets: dict[str, list[str]] | None = None) -> list[TrialResult]:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
     results: list[TrialResult] = []
     for system in systems:
         say(f"[{system}] starting the pipeline ...")
         with Pipeline(system, out_dir / system, codegen=codegen, robot=robot, policy=policy,
-                      policy_python=policy_python) as pipe:
+                      policy_python=policy_python, extra_sets=sets) as pipe:
             for name in tasks:
                 for k in range(trials):
                     r = pipe.trial(TASKS[name], seed + k)
@@ -439,12 +442,16 @@ def cli(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     ap.add_argument("--robot", metavar="NAME_OR_FILE", help="the robot (default xarm7-ability; bunny robots list): "
                     "the scripted operator's grasps are the Ability hand's")
+    ap.add_argument("--set-for", action="append", default=[], metavar="SERVICE:KEY=VALUE",
+                    help="a setting for one service in every system, on top of the system's own "
+                         "(to compare a setting side by side), e.g. arm-control:safety.plan_speed_fraction=1")
     args = ap.parse_args(argv)
+    sets = parse_sets(args.set_for)
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="bunny-eval-"))
     try:
         results = run(args.tasks, args.trials, args.seed, args.systems, out_dir, codegen=not args.no_codegen,
                       quiet=args.json, robot=robot_arg(args.robot), policy=args.policy,
-                      policy_python=args.policy_python)
+                      policy_python=args.policy_python, sets=sets)
     finally:
         if args.out is None:
             shutil.rmtree(out_dir, ignore_errors=True)
