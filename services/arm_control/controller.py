@@ -47,7 +47,7 @@ COARSE_NEVER_CLOSE_M = 0.2
 #: tick's start. A tick moves a hand a few millimetres, so the nearest few are the ones a step can
 #: bring within the margin; all of them (28-46 a hand) would be ~1,000-2,000 pairs in the solver.
 HAND_HINGE_SPHERES = 8
-#: The hinge's pairs cost ~0.4 ms a solve (~1.5x the residuals): a second solver has them, used
+#: The hinge's pairs cost ~0.3 ms a solve (~1.5x the residuals): a second solver has them, used
 #: while the hands are within this much of its activation at the tick's start (two arms close
 #: at most ~2 cm a tick at v_max).
 HANDS_NEAR_SLACK_M = 0.05
