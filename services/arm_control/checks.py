@@ -51,12 +51,15 @@ class Measurement:
     T_world_ee: np.ndarray  # (4, 4)
 
 
+def on_hand(models: ArmModels) -> np.ndarray:
+    """(fine spheres,): True where the sphere is on the hand."""
+    m = models.fine.model
+    return np.array([s.body == m.hand_body for s in m.spheres], dtype=bool)
+
+
 def _hand_pairs(models: ArmModels, other: ArmModels | None = None) -> np.ndarray:
     """(moving fine spheres, fine spheres of the other arm): True where both are on the hand
     (``other`` None: the other arm's spheres have this arm's layout, as the project's robot's)."""
-    def on_hand(m: ArmModels) -> np.ndarray:
-        return np.array([s.body == m.fine.model.hand_body for s in m.fine.model.spheres])
-
     return on_hand(models)[models.moving_fine][:, None] & on_hand(other or models)[None, :]
 
 

@@ -28,7 +28,7 @@ from bunny.robots.spheres import STRUCTURAL_PAIR_M
 from bunny.service import DEFAULT_ROBOT
 from bunny.stat_names import SafetyCheck
 
-from .checks import Measure
+from .checks import Measure, on_hand
 from .config import ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
     ArmKinematics,
@@ -130,8 +130,7 @@ def has_hands_hinge(terms: Terms) -> bool:
 
 def hand_spheres(models: ArmModels) -> np.ndarray:
     """Indices of the fine spheres on the hand."""
-    m = models.fine.model
-    return np.array([i for i, s in enumerate(m.spheres) if s.body == m.hand_body], dtype=np.int64)
+    return np.flatnonzero(on_hand(models))
 
 
 @functools.cache

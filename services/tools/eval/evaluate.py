@@ -233,14 +233,14 @@ class Pipeline:
             deadline = time.monotonic() + START_TIMEOUT_S  # a first run compiles arm-control's solvers
             wanted = set(self.services) - {"router"}
             said = False
-            while (not wanted <= alive or not wanted <= self.trace.services() or self.world() is None
-                   or self.trace.solvers_building()):
+            while ((building := self.trace.solvers_building()) or not wanted <= alive
+                   or not wanted <= self.trace.services() or self.world() is None):
                 if time.monotonic() > deadline:
                     missing = (wanted - alive) | (wanted - self.trace.services())
-                    if not missing:
+                    if building and not missing:
                         raise EvalError(f"arm-control's solvers still building after {START_TIMEOUT_S:.0f} s")
                     raise EvalError(f"services not up after {START_TIMEOUT_S:.0f} s: missing {sorted(missing)}")
-                if not said and self.trace.solvers_building():
+                if building and not said:
                     print("waiting for arm-control's compiled solvers (a first run builds them: minutes)",
                           file=sys.stderr, flush=True)
                     said = True
