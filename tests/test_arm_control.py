@@ -15,6 +15,7 @@ from bunny_services.arm_control.controller import (
     HANDS_NEAR_SLACK_M,
     ArmController,
     arm_models,
+    get_solver,
     hand_spheres,
     rotation_angle,
 )
@@ -387,6 +388,38 @@ def test_a_solver_missing_from_the_cache_runs_uncompiled_until_its_background_bu
     ctl_mod._SOLVERS.clear()
 
 
+def test_a_background_build_named_to_wait_starts_when_the_first_is_done(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """The hand-to-hand solver is built after the arm's main one, not beside it on the same cores."""
+    import time
+
+    from bunny_services.arm_control import controller as ctl_mod
+    from bunny_services.arm_control import solver as solver_mod
+
+    spans: list[tuple[str, float, float]] = []
+    real = solver_mod.compile_cached
+
+    def timed(fn, key, cache, source):  # type: ignore[no-untyped-def]
+        t0 = time.monotonic()
+        try:
+            return real(fn, key, cache, source)
+        finally:
+            spans.append((key, t0, time.monotonic()))
+
+    monkeypatch.setattr(solver_mod, "compile_cached", timed)
+    cfg = ArmControlConfig.model_validate({"terms": {"collision": False, "environment": False},
+                                           "solver": {"codegen": True, "cache_dir": str(tmp_path)}})
+    ctl_mod._SOLVERS.clear()
+    first, _ = get_solver("left", cfg.terms, cfg.solver)
+    second, _ = get_solver("left", cfg.terms.model_copy(update={"singularity": False}), cfg.solver,
+                           build_after=first.builder)
+    assert first.builder is not None and second.builder is not None
+    second.builder.join(300)
+    assert first.compiled and second.compiled
+    (_, _, first_done), (_, second_started, _) = sorted(spans, key=lambda s: s[1])
+    assert second_started >= first_done
+    ctl_mod._SOLVERS.clear()
+
+
 def test_builds_in_threads_never_change_the_working_directory(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """It is the whole process's: background builds run next to the service's threads."""
     import threading
@@ -513,6 +546,7 @@ def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen
                 assert a == b or abs(a - b) < 1e-9
             assert got.active == want.active
             assert np.abs(got.J - want.J).max() < 1e-12 and np.abs(got.T_world_ee - want.T_world_ee).max() < 1e-12
+            assert np.abs(got.fine_world - want.fine_world).max() < 1e-12
             J, T = measure.ee(q)
             assert np.abs(J - want.J).max() < 1e-12 and np.abs(T - want.T_world_ee).max() < 1e-12
             actives.append(want.active)

@@ -433,6 +433,7 @@ def test_a_lerobot_checkpoint_loads_in_its_worker_with_the_datasets_names_and_ra
     policy = LeRobotPolicy(act_run, python=str(LEROBOT_PYTHON), step_timeout_s=30)
     try:
         assert policy.type == "act" and policy.fps == 10.0 and policy.name == "train@last"
+        assert policy.torch_threads == 1  # one thread, not one per core beside the pipeline
         assert set(policy.inputs) == {STATE, "observation.environment_state", "observation.tactile"}
         assert policy.inputs[STATE].names == tuple(STATE_NAMES)
         assert policy.action.names == tuple(ACTION_NAMES)

@@ -49,6 +49,7 @@ class Measurement:
     active: int  # pairs within activation of a cost hinge (hand-to-hand pairs have none)
     J: np.ndarray  # (6, joints) world-aligned geometric Jacobian at the ee
     T_world_ee: np.ndarray  # (4, 4)
+    fine_world: np.ndarray  # (n, 4) this arm's fine spheres x, y, z, r (world): what was measured
 
 
 def on_hand(models: ArmModels) -> np.ndarray:
@@ -81,7 +82,7 @@ def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray |
         d_other, d_hand = d[~hand], d[hand]
     active = int((d_self < act_m).sum() + (d_env < act_env_m).sum() + (d_other < act_m).sum())
     return Measurement(float(d_self.min()), float(d_other.min()), float(d_env.min()), float(d_hand.min()),
-                       active, kin.jac(q), kin.T_world_ee(q))
+                       active, kin.jac(q), kin.T_world_ee(q), np.c_[C, r])
 
 
 def _geometry_function(models: ArmModels) -> ca.Function:
@@ -154,7 +155,7 @@ class Measure:
         fine, _, J, p, R = self._geometry(q)
         if self._kernel is not None:
             self_m, other_m, env_m, hand_m, active = self._kernel(fine, other_fine, act_m, act_env_m)
-            return Measurement(self_m, other_m, env_m, hand_m, active, J, _pose(p, R))
+            return Measurement(self_m, other_m, env_m, hand_m, active, J, _pose(p, R), np.asarray(fine).T)
         C = np.asarray(fine)[:3].T  # (n, 3); np.asarray: the uncompiled fallback returns DMs
         sq = np.einsum("ij,ij->i", C, C)
         d_self = np.sqrt(np.maximum((sq[:, None] + sq[None, :] - 2.0 * (C @ C.T)).take(self._self_flat), 0.0))
@@ -174,7 +175,7 @@ class Measure:
             other_m, hand_m = float(d_other.min()), float(d_hand.min())
             active += int(np.count_nonzero(d_other < act_m))
         return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())), hand_m,
-                           int(active), np.asarray(J), _pose(p, R))
+                           int(active), np.asarray(J), _pose(p, R), np.asarray(fine).T)
 
     def ee(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J (6, 7), T_world_ee (4, 4)) at ``q``: the same kinematics, without the distances."""

@@ -14,6 +14,7 @@ violated quantity worse.
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -28,7 +29,7 @@ from bunny.robots.spheres import STRUCTURAL_PAIR_M
 from bunny.service import DEFAULT_ROBOT
 from bunny.stat_names import SafetyCheck
 
-from .checks import Measure, on_hand
+from .checks import Measure, Measurement, on_hand
 from .config import ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
     ArmKinematics,
@@ -95,10 +96,11 @@ def arm_models(side: Side, robot: str = DEFAULT_ROBOT) -> ArmModels:
 _SOLVERS: dict[tuple, NlpSolver] = {}
 
 
-def get_solver(side: Side, terms: Terms, solver: SolverConfig,
-               robot: str = DEFAULT_ROBOT, hands: bool = False) -> tuple[NlpSolver, ProblemSpec]:
+def get_solver(side: Side, terms: Terms, solver: SolverConfig, robot: str = DEFAULT_ROBOT,
+               hands: bool = False, build_after: threading.Thread | None = None) -> tuple[NlpSolver, ProblemSpec]:
     """The solver of this structure, built once per process (and compiled once per machine).
-    ``hands``: with the hand-to-hand hinge (hinge collision form only)."""
+    ``hands``: with the hand-to-hand hinge (hinge collision form only). ``build_after``: a
+    background build waits for that one."""
     models = arm_models(side, robot)
     other = arm_models("right" if side == "left" else "left", robot)
     other_hand = () if robot == DEFAULT_ROBOT or not terms.collision else tuple(
@@ -120,7 +122,8 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig,
         extra["problem"] = prob.fingerprint()
         _SOLVERS[key] = NlpSolver(prob, **opts, codegen=solver.codegen,
                                   cache_dir=Path(solver.cache_dir) if solver.cache_dir else None,
-                                  key=spec.key(models.coarse.model, extra), background=solver.background_build)
+                                  key=spec.key(models.coarse.model, extra), background=solver.background_build,
+                                  build_after=build_after)
     return _SOLVERS[key], spec
 
 
@@ -187,8 +190,11 @@ class ArmController:
         if not self.dls:
             self.solver, self.spec = get_solver(side, config.terms, config.solver, config.robot)
             #: the same problem with the hand-to-hand hinge, for ticks that start with the hands near
+            #: (built after the main one: most ticks need that one, and two builds per arm at once
+            #: on 2 cores held a new robot's pipeline uncompiled for over 14 min)
             self.solver_hands: tuple[NlpSolver, ProblemSpec] | None = (
-                get_solver(side, config.terms, config.solver, config.robot, hands=True)
+                get_solver(side, config.terms, config.solver, config.robot, hands=True,
+                           build_after=self.solver.builder)
                 if has_hands_hinge(config.terms) else None)
         m = self.models.fine.model
         s = config.safety
@@ -233,11 +239,12 @@ class ArmController:
             return None, None
         return self._other_measure.spheres(q_other)
 
-    def nearest_other_hand(self, q: np.ndarray, other_fine: np.ndarray | None, k: int) -> np.ndarray | None:
-        """(k, 4): the other hand's ``k`` fine spheres nearest this hand at ``q`` (None: no other arm)."""
+    def nearest_other_hand(self, fine_world: np.ndarray, other_fine: np.ndarray | None, k: int) -> np.ndarray | None:
+        """(k, 4): the other hand's ``k`` fine spheres nearest this hand, given this arm's world fine
+        spheres (n, 4) (None: no other arm)."""
         if other_fine is None or k == 0:
             return None
-        mine = self.measure.spheres(q)[0][self._my_hand]
+        mine = fine_world[self._my_hand]
         theirs = other_fine[self._other_hand]
         d = np.linalg.norm(mine[:, None, :3] - theirs[None, :, :3], axis=-1) - mine[:, None, 3] - theirs[None, :, 3]
         return theirs[np.argsort(d.min(axis=0), kind="stable")[:k]]
@@ -248,8 +255,12 @@ class ArmController:
 
     def _checks(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, int, np.ndarray]:
         """The checks at ``q``, the pairs within activation and ``T_world_ee`` (one compiled call)."""
+        c, m = self._measured(q, other_fine)
+        return c, m.active, m.T_world_ee
+
+    def _measured(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, Measurement]:
         m = self.measure(q, other_fine, self._act_m, self._act_env_m)
-        return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J), m.hand_m), m.active, m.T_world_ee
+        return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J), m.hand_m), m
 
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
         return self._refusal(c, c_prev) is None
@@ -303,7 +314,8 @@ class ArmController:
         lo, hi = self.bounds(q_prev, dt_s, startup)
         if self.dls:
             return self._dls_step(q_prev, T, lo, hi, other_fine)
-        c_prev, active_prev, T_prev = self._checks(q_prev, other_fine)
+        c_prev, m_prev = self._measured(q_prev, other_fine)
+        active_prev, T_prev = m_prev.active, m_prev.T_world_ee
         sin_active = bool(self.config.terms.singularity and c_prev.sigma_min < s.s_low)
         scalars = {"w_pos": w.pos_per_m2, "w_rot": w.rot_per_rad2, "w_smooth": w.smooth_per_rad2,
                    "w_col": w.col_per_m2, "w_env": w.env_per_m2, "w_sin": w.sin,
@@ -319,7 +331,7 @@ class ArmController:
         k = spec.n_other_hand
         p = pack_params(q_prev=q_prev, T_target=T_goal, scalars=scalars,
                         other_spheres=other_coarse if spec.n_other else None, n_other=spec.n_other,
-                        other_hand_spheres=self.nearest_other_hand(q_prev, other_fine, k), n_other_hand=k)
+                        other_hand_spheres=self.nearest_other_hand(m_prev.fine_world, other_fine, k), n_other_hand=k)
         q0 = np.clip(q_prev, lo, hi)
         out = solver.solve(q0, lo, hi, p)
         q_sol = out.q_rad

@@ -68,10 +68,13 @@ class NlpSolver:
     the SX virtual machine (``self.compiled`` says which one runs). ``background``: a library not
     yet in the cache is built in a thread while the uncompiled solver runs, and replaces it when
     ready (a fresh install starts at once; the next start is compiled from the first tick).
+    ``build_after``: that build first (a solver the pipeline needs less, built once the one it
+    needs more is done, rather than beside it on the same cores).
     """
 
     def __init__(self, problem: Problem, *, kind: str, max_iter: int, tol: float,
-                 codegen: bool, cache_dir: Path | None, key: str, background: bool = False) -> None:
+                 codegen: bool, cache_dir: Path | None, key: str, background: bool = False,
+                 build_after: threading.Thread | None = None) -> None:
         if kind == "gauss_newton" and not problem.least_squares:
             raise ValueError("gauss_newton needs the least-squares forms (ik_form=squared, collision_form=hinge)")
         self.kind = kind
@@ -107,7 +110,8 @@ class NlpSolver:
         self.builder: threading.Thread | None = None
         if codegen:
             if background and not (cache / key / "solver.so").exists() and compiler() is not None:
-                self.builder = threading.Thread(target=self._build_in_background, args=(key, cache, source),
+                self.builder = threading.Thread(target=self._build_in_background,
+                                                args=(key, cache, source, build_after),
                                                 daemon=True, name=f"build-{self._solver.name()}")
                 self.builder.start()
             else:
@@ -128,8 +132,11 @@ class NlpSolver:
                 return
         self.compiled = True
 
-    def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, Path], None]) -> None:
+    def _build_in_background(self, key: str, cache: Path, source: Callable[[ca.Function, Path], None],
+                             after: threading.Thread | None) -> None:
         lower_this_thread()  # seconds of code generation: not at the service's real-time priority
+        if after is not None:
+            after.join()
         t0 = time.monotonic()
         try:
             self._use(compile_cached(self._solver, key, cache, source))

@@ -17,6 +17,9 @@ class PolicyRunnerConfig(ServiceConfig):
     policy_python: str | None = Field(default=None, description="the Python that runs a LeRobot checkpoint "
                                       "(one with lerobot and torch; None: this one)")
     device: str = Field(default="cpu", description="torch device of a LeRobot policy")
+    torch_threads: int = Field(default=1, ge=0, description="torch's CPU threads for a LeRobot policy (0: "
+                               "torch's default, one per core: on a small machine they contend with the "
+                               "pipeline's own processes)")
     fps: float | None = Field(default=None, gt=0, le=200, description="inference rate [Hz] (None: the "
                               "policy's, i.e. its training dataset's)")
     publish_hz: float = Field(default=50.0, gt=0, le=500, description="each step's targets are sent again at "

@@ -59,11 +59,12 @@ def _json(a: np.ndarray) -> object:
 
 class LeRobotPolicy:
     def __init__(self, path: Path, *, python: str | None = None, device: str = "cpu",
-                 load_timeout_s: float = 180.0, step_timeout_s: float = 1.0) -> None:
+                 load_timeout_s: float = 180.0, step_timeout_s: float = 1.0, torch_threads: int = 1) -> None:
         self.path = checkpoint_dir(path)
         self.step_timeout_s = step_timeout_s
         self.name = _name(self.path)
-        self._proc = subprocess.Popen([python or sys.executable, str(WORKER), str(self.path), device],
+        self._proc = subprocess.Popen([python or sys.executable, str(WORKER), str(self.path), device,
+                                       str(torch_threads)],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         self._answers: queue.Queue[dict[str, np.ndarray] | None] = queue.Queue()
         self._lock = threading.Lock()
@@ -78,6 +79,7 @@ class LeRobotPolicy:
             raise PolicyError(f"the LeRobot worker's hello is not an object: {h!r}")
         self.type: str = h["type"]
         self.fps: float = float(h["fps"]) if h.get("fps") else 0.0  # 0: unknown (the runner's config says)
+        self.torch_threads = int(h.get("torch_threads", 0))  # what the worker's torch runs with
         self.inputs = {k: Feature(k, tuple(f["shape"]), tuple(f["names"]) if f.get("names") else None)
                        for k, f in h["inputs"].items()}
         a = h["action"]

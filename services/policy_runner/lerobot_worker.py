@@ -1,6 +1,6 @@
 """Runs a LeRobot checkpoint for policy-runner, in the Python that has lerobot and torch (imports no bunny).
 
-    python lerobot_worker.py CHECKPOINT_DIR DEVICE
+    python lerobot_worker.py CHECKPOINT_DIR DEVICE [TORCH_THREADS]
 
 Frames on stdin/stdout: a 4-byte little-endian length, then an ``.npz``. The first frame out is
 the hello (``hello.json``: the policy's type, its input and output features, their names and the
@@ -52,9 +52,13 @@ def dataset_info(path: Path) -> dict:
 
 def main() -> int:
     path, device = Path(sys.argv[1]), sys.argv[2]
+    threads = int(sys.argv[3]) if len(sys.argv) > 3 else 0
     out, sys.stdout = sys.stdout.buffer, sys.stderr  # only frames go to the pipe
     try:
         import torch
+
+        if threads > 0:  # (0: torch's default, a thread per core)
+            torch.set_num_threads(threads)
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -73,7 +77,7 @@ def main() -> int:
                         for k, f in cfg.input_features.items()},
              "action": {"shape": list(cfg.output_features["action"].shape),
                         "names": feats.get("action", {}).get("names")},
-             "chunk": cfg.type == "act"}
+             "chunk": cfg.type == "act", "torch_threads": torch.get_num_threads()}
     write_frame(out, hello=text(hello))
     image_keys = [k for k, f in cfg.input_features.items() if len(f.shape) == 3]
     while (frame := read_frame(sys.stdin.buffer)) is not None:

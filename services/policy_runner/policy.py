@@ -58,14 +58,16 @@ class Policy(Protocol):
 
 
 def load_policy(spec: str, *, robot: Any, python: str | None = None, device: str = "cpu",
-                timeout_s: float = 1.0) -> Policy:
+                timeout_s: float = 1.0, torch_threads: int = 1) -> Policy:
     """``module:attribute`` or a LeRobot checkpoint directory (``config.json`` and weights); ``timeout_s``: the
-    longest a LeRobot worker's step may take (an in-process policy is timed, not interrupted)."""
+    longest a LeRobot worker's step may take (an in-process policy is timed, not interrupted);
+    ``torch_threads``: a LeRobot worker's CPU threads (0: torch's default)."""
     path = Path(spec).expanduser()
     if path.is_dir():
         from .lerobot_client import LeRobotPolicy
 
-        return LeRobotPolicy(path, python=python, device=device, step_timeout_s=timeout_s)
+        return LeRobotPolicy(path, python=python, device=device, step_timeout_s=timeout_s,
+                             torch_threads=torch_threads)
     if ":" not in spec:
         raise PolicyError(f"policy {spec!r} is neither a directory (a LeRobot checkpoint) nor module:attribute")
     module_name, attr = spec.split(":", 1)

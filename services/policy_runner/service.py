@@ -85,7 +85,7 @@ class PolicyRunner(Service[PolicyRunnerConfig]):
         if not cfg.policy:
             raise PolicyError("no policy given (policy: a LeRobot checkpoint directory or module:attribute)")
         policy = load_policy(cfg.policy, robot=self.robot, python=cfg.policy_python, device=cfg.device,
-                             timeout_s=cfg.inference_timeout_s)
+                             timeout_s=cfg.inference_timeout_s, torch_threads=cfg.torch_threads)
         try:
             self.map = ObservationMap.build(policy, self.robot)
             self.fps = float(cfg.fps or policy.fps or 0.0)

@@ -3,9 +3,11 @@
 A 7-joint arm reaches one hand pose in many ways, and arm-control follows the hand from where the
 arm is, so a joint at a symmetric point can turn either way for the same task: the scripted
 pick-place turns the right forearm (joint 5) by about +4 or −3.1 rad to hold the hand palm-in,
-decided by a hundredth of a radian of noise at the start. A policy that regresses actions
-(ACT without its VAE, any L1/L2 policy) averages the two ways into one that is neither
-(docs/policies.md has what it cost).
+decided by a hundredth of a radian of noise at the start (the home, joints 1, 3, 5 and 7 at 0,
+is the arm's mirror point). A policy that regresses actions (ACT without its VAE, any L1/L2
+policy) averages the two ways into one that is neither (docs/policies.md has what it cost).
+Recorded from a start 0.1 rad off that point (robot-driver's ``sim.home_q_rad``), every
+demonstration takes the same way.
 
 A joint's *turn* in an episode is its largest excursion from where it started (signed). A state
 column turns both ways when at least two episodes turn it by more than ``TWO_WAYS_RAD`` each way.
@@ -66,7 +68,8 @@ class Ways:
                 out.append(f"{name} turns two ways: + in {len(plus)} episodes (by {plus.min():.1f} to "
                            f"{plus.max():.1f} rad), − in {len(minus)} (by {-minus.max():.1f} to {-minus.min():.1f}); a "
                            f"policy that regresses actions averages them into neither: --turn {name}=+ or "
-                           f"--turn {name}=- keeps one")
+                           f"--turn {name}=- keeps one (or record from a start off the arm's mirror point: "
+                           "docs/policies.md)")
         return out
 
 
