@@ -37,6 +37,7 @@ class ArmControlCounter(StrEnum):
     """arm-control's per-side counters."""
 
     HOLD = "hold"  # a command that holds the last pose (no target, stale frames)
+    UNDRIVEN_HOLD = "hold/undriven"  # a hold of a side the driving policy sends nothing for (one-handed)
     SAFETY_BACKOFF = "safety_backoff"  # a step shortened by the collision / singularity checks
     REJECTED_SOLUTION = "rejected_solution"  # a solver result the checks refused
     RESYNC_TO_MEASURED = "resync_to_measured"  # the robot was elsewhere: restarted from it

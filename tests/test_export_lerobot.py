@@ -201,6 +201,29 @@ def test_objects_by_position_only_for_a_policy_that_should_not_see_a_round_toys_
         export_lerobot(episodes, tmp_path / "noee", fps=10, images=False, object_fields=("right_ee_dx",))
 
 
+def test_one_side_and_some_objects_for_a_one_handed_task(episodes: list[Path], dataset: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """A policy for a one-handed task learns that arm: the idle one's jitter is neither input nor target."""
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "left"
+    export_lerobot(episodes, root, fps=10, images=False, sides=("left",), objects=("toy",))
+    f = json.loads((root / "meta/info.json").read_text())["features"]
+    plain = json.loads((dataset / "meta/info.json").read_text())["features"]
+    for key, n in (("observation.state", 17), ("action", 13), ("observation.tactile", 30)):
+        names = plain[key]["names"]
+        assert f[key]["names"] == [x for x in names if x.startswith("left/")] and f[key]["shape"] == [n]
+        ours = np.array(pq.read_table(root / "data/chunk-000/file-000.parquet").to_pydict()[key])
+        full = np.array(pq.read_table(dataset / "data/chunk-000/file-000.parquet").to_pydict()[key])
+        np.testing.assert_array_equal(ours, full[:, [names.index(x) for x in f[key]["names"]]])
+    assert f["observation.environment_state"]["names"][0] == "toy/x"
+    with pytest.raises(ExportError, match="the scene has no cup \\(it has toy\\)"):
+        export_lerobot(episodes, tmp_path / "cup", fps=10, images=False, objects=("cup",))
+    assert export_cli([*map(str, episodes), "--format", "lerobot", "--sides", "middle", "--out",
+                       str(tmp_path / "bad")]) == 1
+    assert "--sides 'middle': name left, right or both" in capsys.readouterr().err
+
+
 def test_demonstrations_that_turn_a_joint_both_ways_are_said_and_one_way_can_be_kept(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # the right forearm to +3 or −3 rad for the same task: a regressing policy averages them into neither

@@ -85,6 +85,20 @@ class Reach:
         return np.tile(self.target(), (4, 1))  # a chunk of 4 steps
 
 
+class LeftHanded(Reach):
+    """Reach with the left side only (a one-handed task's policy): names no right joint."""
+
+    name = "left-handed"
+
+    def __init__(self, robot: object = None) -> None:
+        super().__init__(robot)
+        self.left = [i for i, n in enumerate(ACTION_NAMES) if n.startswith("left/")]
+        self.action = Feature(ACTION, (len(self.left),), tuple(ACTION_NAMES[i] for i in self.left))
+
+    def infer(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return super().infer(observation)[:, self.left]
+
+
 class NaNs(Reach):
     name = "nans"
 
@@ -399,6 +413,30 @@ def test_a_policy_drives_through_the_checks_until_the_operator_clutch_takes_over
             assert control_cli([*connect, "policy", "reach"]) == 0
             wait_for(lambda: runner_stats[-1].counters.get("rollouts/started") == 2 and
                      runner_stats[-1].counters["targets/published"] > published, timeout_s=10, what="a second rollout")
+    finally:
+        robot.stop()
+
+
+def test_a_one_handed_policy_drives_its_side_and_the_other_holds_counted_apart(router) -> None:  # type: ignore[no-untyped-def]
+    robot = PerfectRobot(router)
+    common = {"bus": router.client_config().model_dump(), "stats_period_s": 0.2}
+    arm_cfg = ArmControlConfig.model_validate({**common, "solver": {"codegen": False}})
+    runner_cfg = PolicyRunnerConfig.model_validate({**common, "instance": "one",
+                                                    "policy": "test_policy_runner:LeftHanded"})
+    arm_stats: list[ServiceStats] = []
+    robot.bus.subscribe(keys.STATS(service="arm-control", instance=arm_cfg.instance), lambda r: arm_stats.append(r.msg))
+    try:
+        with ServiceThread(ArmControl, arm_cfg, start_timeout_s=120), ServiceThread(PolicyRunner, runner_cfg):
+            wait_for(lambda: abs(robot.q["left"][0] - 0.3) < 1e-3, timeout_s=20, what="left joint1 at the target")
+            wait_for(lambda: len(robot.arm_cmds["right"]) >= 10, timeout_s=5, what="the right arm's holds")
+            with robot.lock:
+                assert all(c.source_seq == -1 for c in robot.arm_cmds["right"][-10:])  # arm-control holds it
+                assert np.allclose(robot.q["right"], Q_HOME, atol=1e-6)
+            before = arm_stats[-1].counters  # (teleop's holds before the policy was granted are in it)
+            time.sleep(0.6)
+            after = arm_stats[-1].counters
+            for name, more in (("right/hold/undriven", True), ("right/hold", False), ("left/hold", False)):
+                assert (after.get(name, 0) > before.get(name, 0) + 5) is more, name  # held, but not a fault
     finally:
         robot.stop()
 

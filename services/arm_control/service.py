@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
@@ -67,7 +68,8 @@ class ArmControl(Service[ArmControlConfig]):
         self.policy_name, self._source_reason, self._source_changes = "", "start", 0
         self._last_source_pub_s = 0.0
         self._last_target_seq: dict[Side, int | None] = {s: None for s in SIDES}
-        self._last_target_s = 0.0
+        self._last_target_s: dict[Side, float] = {s: 0.0 for s in SIDES}
+        self._policy_drove: set[Side] = set()  # the sides the driving policy has sent a target for
         self.bus.serve(keys.ARM_INIT_RPC, self._on_init)
         self.bus.serve(keys.CLUTCH_RPC, self._on_clutch)
         self.bus.serve(keys.SOURCE_RPC, self._on_source)
@@ -119,7 +121,8 @@ class ArmControl(Service[ArmControlConfig]):
             self.teleop.reanchor_all()
         else:
             self._last_target_seq = {s: t.msg.seq if (t := self.targets[s].get()) else None for s in SIDES}
-            self._last_target_s = time.monotonic()
+            self._last_target_s = dict.fromkeys(SIDES, time.monotonic())
+            self._policy_drove = set()
         self.source, self.policy_name, self._source_reason = source, policy, reason
         self._source_changes += 1
         self.log.info("control source: %s%s (%s)", source, f" {policy}" if policy else "", reason)
@@ -167,8 +170,9 @@ class ArmControl(Service[ArmControlConfig]):
                 self._publish_hold(-1)
 
     def _follow_policy(self, now: float) -> None:
-        """Step each side towards its new policy target; hold while none comes."""
-        fresh = False
+        """Step each side towards its new policy target; hold a side while none comes for it (a
+        one-handed policy drives one side: the other holds where it is)."""
+        fresh: set[Side] = set()
         for s in SIDES:
             got = self.targets[s].get()
             if got is None or got.msg.seq == self._last_target_seq[s]:
@@ -191,15 +195,18 @@ class ArmControl(Service[ArmControlConfig]):
                 self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
             if "clipped" in step.notes:
                 self.counters.inc(per_side(s, Count.POLICY_CLIPPED))
-            fresh = True
+            fresh.add(s)
             self._command(s, step, now, target.seq)
         self._sync_states()
-        if fresh:
-            self._last_target_s = now
-        elif now - self._last_target_s > self.config.policy.stale_after_s and \
-                now - self._last_hold_s >= 1.0 / self.config.hold_publish_hz:
+        for s in fresh:
+            self._last_target_s[s] = now
+        self._policy_drove |= fresh
+        stale = [s for s in SIDES if now - self._last_target_s[s] > self.config.policy.stale_after_s]
+        if stale and now - self._last_hold_s >= 1.0 / self.config.hold_publish_hz:
             self._last_hold_s = now
-            self._publish_hold(-1)
+            # a side it has never driven while the other runs is a one-handed policy's: held, not a fault
+            undriven = {s for s in stale if s not in self._policy_drove and self._policy_drove}
+            self._publish_hold(-1, stale, undriven)
 
     def _sync_states(self) -> None:
         for s in SIDES:
@@ -215,14 +222,16 @@ class ArmControl(Service[ArmControlConfig]):
                 self.q_cmd[s] = q_meas.copy()
                 self.counters.inc(per_side(s, Count.RESYNC_TO_MEASURED))
 
-    def _publish_hold(self, seq: int) -> None:
-        for s in SIDES:
+    def _publish_hold(self, seq: int, sides: Sequence[Side] = SIDES,
+                      undriven: Collection[Side] = ()) -> None:
+        """Hold ``sides`` where they were commanded; ``undriven`` ones are counted apart."""
+        for s in sides:
             q = self.q_cmd[s]
             if q is not None:
                 self._last_cmd_s[s] = self._tick_s  # the next step's speed bound counts from here
                 self.pubs[s].put(ArmJointCommand(side=s, stamp_ns=time.time_ns(), plan_stamp_ns=self._plan_ns(s),
                                                  source_seq=seq, q_rad=q))
-                self.counters.inc(per_side(s, Count.HOLD))
+                self.counters.inc(per_side(s, Count.UNDRIVEN_HOLD if s in undriven else Count.HOLD))
 
     def _plan_ns(self, s: Side) -> int:
         """This tick's plan stamp for side ``s``, strictly after its last one."""

@@ -24,7 +24,7 @@ from typing import TextIO
 
 from bunny import keys
 from bunny.bus import Bus, BusConfig, BusError, Received, RequestError
-from bunny.messages import EpisodeRequest, EpisodeStatus
+from bunny.messages import SIDES, EpisodeRequest, EpisodeStatus, Side
 
 
 # --------------------------------------------------------------------------- record
@@ -179,6 +179,17 @@ def recover_cli(argv: Sequence[str] | None = None) -> int:
 
 
 # --------------------------------------------------------------------------- export
+def _parse_sides(text: str | None) -> list[Side] | None:
+    from bunny_services.tools.episodes.export import ExportError
+
+    if text is None:
+        return None
+    sides = [t.strip() for t in text.split(",") if t.strip()]
+    if not sides or any(t not in SIDES for t in sides):
+        raise ExportError(f"--sides {text!r}: name left, right or both")
+    return sides  # type: ignore[return-value]
+
+
 def export_cli(argv: Sequence[str] | None = None) -> int:
     from bunny.robots.robotfile import RobotFileError, load_robot
     from bunny_services.tools.episodes.export import MAX_GAP_S, ExportError, export_zarr
@@ -203,6 +214,13 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
                    help="lerobot: the sim's objects in observation.environment_state by these of x,y,z,qw,qx,qy,qz "
                         "and {left,right}_ee_d{x,y,z} (each object from that ee frame) only (e.g. x,y,z: "
                         "positions; default the seven pose fields)")
+    p.add_argument("--objects", metavar="NAMES",
+                   help="lerobot: only these of the sim's objects in observation.environment_state (e.g. toy,bin: "
+                        "the ones the task uses; default all)")
+    p.add_argument("--sides", metavar="SIDES",
+                   help="only these arms and hands (left, right, or left,right; default every one recorded): "
+                        "their state, action and touch. For a one-handed task, the other arm's idle jitter is "
+                        "otherwise half the action a policy learns")
     p.add_argument("--only-success", action="store_true", help="skip episodes not marked successful")
     p.add_argument("--turn", action="append", default=[], metavar="JOINT=+|-",
                    help="keep only the episodes that turn this state column (e.g. right/joint5) this way: its "
@@ -219,16 +237,19 @@ def export_cli(argv: Sequence[str] | None = None) -> int:
     common = dict(images=not args.no_images, image_size=size, tactile=not args.no_tactile, overwrite=args.overwrite,
                   only_success=args.only_success, max_gap_s=args.max_gap_s)
     fields = [f.strip() for f in args.object_fields.split(",")] if args.object_fields else None
+    objects = [o.strip() for o in args.objects.split(",")] if args.objects else None
     try:
+        common["sides"] = _parse_sides(args.sides)
         common["turns"] = [parse_turn(t) for t in args.turn]
         robot = load_robot(args.robot) if args.robot else None
         if args.format == "lerobot":
             if args.rate_hz != int(args.rate_hz):
                 raise ExportError(f"--fps must be a whole number for LeRobot, not {args.rate_hz:g}")
             rep = export_lerobot(args.files, args.out, fps=int(args.rate_hz), robot=robot,
-                                 state_with_tactile=args.tactile_in_state, object_fields=fields, **common)
-        elif args.tactile_in_state or fields is not None:
-            raise ExportError("--tactile-in-state and --object-fields are for --format lerobot")
+                                 state_with_tactile=args.tactile_in_state, object_fields=fields, objects=objects,
+                                 **common)
+        elif args.tactile_in_state or fields is not None or objects is not None:
+            raise ExportError("--tactile-in-state, --object-fields and --objects are for --format lerobot")
         else:
             rep = export_zarr(args.files, args.out, rate_hz=args.rate_hz, robot=robot, **common)
     except (ExportError, RobotFileError, OSError, ValueError) as exc:

@@ -161,12 +161,19 @@ def recorded_robot(ep: EpisodeFile) -> Robot:
 
 def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
           image_size: tuple[int, int] | None = None, tactile: bool = True, robot: Robot | None = None,
-          max_gap_s: float = MAX_GAP_S, object_fields: Sequence[str] = F.POSE_FIELDS) -> Aligned:
-    """``object_fields``: of bunny.features.FIELDS, what each sim object holds in ``environment``."""
+          max_gap_s: float = MAX_GAP_S, object_fields: Sequence[str] = F.POSE_FIELDS,
+          sides: Sequence[Side] | None = None, objects: Sequence[str] | None = None) -> Aligned:
+    """``object_fields``: of bunny.features.FIELDS, what each sim object holds in ``environment``;
+    ``sides``: the arms and hands whose state, action and touch are exported (None: every one
+    recorded); ``objects``: the sim's objects in ``environment`` (None: all)."""
     if bad := [f for f in object_fields if f not in F.FIELDS]:
         raise ExportError(f"--object-fields: {', '.join(bad)} is not one of {', '.join(F.FIELDS)}")
     robot = robot if robot is not None else recorded_robot(ep)
-    sides = _sides(ep)
+    recorded = _sides(ep)
+    if sides is not None and (lacking := [s for s in sides if s not in recorded]):
+        raise ExportError(f"{ep.path.name}: --sides {', '.join(lacking)}, which it did not record "
+                          f"(it has {', '.join(recorded) or 'none'})")
+    sides = recorded if sides is None else [s for s in SIDES if s in sides]
     if not sides:
         raise ExportError(f"{ep.path.name}: no joint states recorded")
     states = [ep.streams[keys.JOINT_STATE(side=s).key] for s in sides]
@@ -219,9 +226,10 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
                     frames.append(cache[int(i)])
                 out.images[name] = np.stack(frames)
     if scene is not None:
-        out.environment, out.environment_names = _environment(t, scene, object_fields)
-    elif tuple(object_fields) != F.POSE_FIELDS:
-        raise ExportError(f"{ep.path.name}: --object-fields, but no scene state was recorded (simulation only)")
+        out.environment, out.environment_names = _environment(t, scene, object_fields, objects)
+    elif tuple(object_fields) != F.POSE_FIELDS or objects is not None:
+        raise ExportError(f"{ep.path.name}: --object-fields or --objects, but no scene state was recorded "
+                          "(simulation only)")
     out.tactile_sites = [f"{s}/{n}" for s in sides if keys.TACTILE(side=s).key in ep.streams
                          for n in robot.spec.hands[s].sensor_names]
     if tactile:
@@ -229,10 +237,15 @@ def align(ep: EpisodeFile, rate_hz: float = 10.0, *, images: bool = True,
     return out
 
 
-def _environment(t: np.ndarray, scene: Stream, fields: Sequence[str]) -> tuple[np.ndarray, list[str]]:
-    """The sim's objects' ``fields`` on the grid: positions interpolated, orientations too (then
-    renormalised, w >= 0), offsets from the ee frames too."""
+def _environment(t: np.ndarray, scene: Stream, fields: Sequence[str],
+                 only: Sequence[str] | None = None) -> tuple[np.ndarray, list[str]]:
+    """The sim's objects' (those of ``only``, None: all) ``fields`` on the grid: positions
+    interpolated, orientations too (then renormalised, w >= 0), offsets from the ee frames too."""
     objects = sorted({b["name"] for b in scene.messages[0]["bodies"]} - F.ROBOT_BODIES)
+    if only is not None:
+        if lacking := [o for o in only if o not in objects]:
+            raise ExportError(f"--objects: the scene has no {', '.join(lacking)} (it has {', '.join(objects)})")
+        objects = [o for o in objects if o in only]
     rows = []
     for msg in scene.messages:
         poses = {b["name"]: np.asarray(b["T_world_body"], float) for b in msg["bodies"]}
@@ -333,7 +346,8 @@ def aligned_episodes(paths: list[Path], skipped: list[dict[str, str]], *, only_s
 def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, images: bool = True,
                 image_size: tuple[int, int] | None = None, tactile: bool = True,
                 overwrite: bool = False, only_success: bool = False, robot: Robot | None = None,
-                max_gap_s: float = MAX_GAP_S, turns: Sequence[Turn] = ()) -> ExportReport:
+                max_gap_s: float = MAX_GAP_S, turns: Sequence[Turn] = (),
+                sides: Sequence[Side] | None = None) -> ExportReport:
     import zarr
 
     output = Path(output)
@@ -343,7 +357,7 @@ def export_zarr(paths: list[Path], output: Path, *, rate_hz: float = 10.0, image
     ways = Ways()
     aligned = list(aligned_episodes(paths, skipped, only_success=only_success, turns=turns, ways=ways,
                                     rate_hz=rate_hz, images=images, image_size=image_size, tactile=tactile,
-                                    robot=robot, max_gap_s=max_gap_s))
+                                    robot=robot, max_gap_s=max_gap_s, sides=sides))
     if not aligned:
         raise ExportError("no episode to export" + "".join(f"; {s['reason']}" for s in skipped))
     first = aligned[0][1]

@@ -37,6 +37,7 @@ import numpy as np
 
 from bunny import features as F
 from bunny.features import image_key
+from bunny.messages import Side
 from bunny.robots.robotfile import Robot
 from bunny_services.tools.episodes.episode_file import EpisodeFile
 from bunny_services.tools.episodes.export import MAX_GAP_S, Aligned, ExportError, ExportReport, aligned_episodes
@@ -269,12 +270,16 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
                    image_size: tuple[int, int] | None = None, tactile: bool = True, overwrite: bool = False,
                    only_success: bool = False, robot: Robot | None = None, max_gap_s: float = MAX_GAP_S,
                    codec: str = VIDEO_CODEC, state_with_tactile: bool = False,
-                   object_fields: Sequence[str] | None = None, turns: Sequence[Turn] = ()) -> ExportReport:
+                   object_fields: Sequence[str] | None = None, turns: Sequence[Turn] = (),
+                   sides: Sequence[Side] | None = None, objects: Sequence[str] | None = None) -> ExportReport:
     """Write ``paths`` as one LeRobotDataset at ``output`` (its ``root``); one episode at a time in memory.
     ``state_with_tactile``: :func:`tactile_in_state`; ``object_fields``: of bunny.features.FIELDS, what
     each sim object holds in ``observation.environment_state`` (default its pose: x, y, z, qw, qx, qy,
     qz; ``x,y,z``: positions only, for objects whose turn about the vertical does not matter to the
-    task, as the round toy's; ``right_ee_dx,right_ee_dy,right_ee_dz``: where it is from the right hand)."""
+    task, as the round toy's; ``right_ee_dx,right_ee_dy,right_ee_dz``: where it is from the right hand);
+    ``sides``: the arms and hands exported (None: every one recorded; a task done with one hand, so
+    that the other's idle jitter is neither input nor target); ``objects``: the sim's objects that
+    ``observation.environment_state`` holds (None: all)."""
     from bunny_services.tools.episodes.export import recorded_robot
 
     if int(fps) != fps or fps <= 0:
@@ -291,7 +296,7 @@ def export_lerobot(paths: list[Path], output: Path, *, fps: int = 10, images: bo
     try:
         for ep, a in aligned_episodes(paths, skipped, only_success=only_success, turns=turns, ways=ways,
                                       rate_hz=float(fps), images=images, image_size=image_size, tactile=tactile,
-                                      robot=robot, max_gap_s=max_gap_s,
+                                      robot=robot, max_gap_s=max_gap_s, sides=sides, objects=objects,
                                       object_fields=F.POSE_FIELDS if object_fields is None else tuple(object_fields)):
             if state_with_tactile:
                 a = tactile_in_state(a)
