@@ -35,7 +35,7 @@ from bunny_services.recorder.service import Recorder
 from bunny_services.recorder.writer import EpisodeWriter, Item, WriterSettings
 from bunny_services.tools.episodes.cli import export_cli, record_cli, recover_cli, report_cli
 from bunny_services.tools.episodes.episode_file import read_episode
-from bunny_services.tools.episodes.export import FORCE_THRESHOLD, IMPULSE_THRESHOLD, export_zarr
+from bunny_services.tools.episodes.export import FORCE_THRESHOLD, IMPULSE_THRESHOLD, ExportError, export_zarr
 from bunny_services.tools.episodes.report import report
 from bunny_services.tools.loadgen import nominal_streams, publish_mix, sequence_of
 from bunny_services.tools.testing import InProcessRouter
@@ -428,6 +428,24 @@ def test_export_aligns_streams_on_the_10_hz_grid(sim_episode: Path, tmp_path: Pa
     assert (points[:, 0, 4] == (np.abs(impulse[:, 0]) > IMPULSE_THRESHOLD)).all()
     assert points[:, 0, 3].any() and not points[:, 0, 3].all()
     assert np.linalg.norm(points[0, 0, :3] - np.array([0.0, 0.4, 0.0])) < 1.5  # the left hand's FSR, in the world
+
+
+def test_export_of_one_side_holds_only_its_columns(sim_episode: Path, tmp_path: Path) -> None:
+    import zarr
+
+    export_zarr([sim_episode], tmp_path / "both.zarr", rate_hz=10, images=False)
+    export_zarr([sim_episode], tmp_path / "right.zarr", rate_hz=10, images=False, sides=("right",))
+    both, right = (zarr.open_group(str(tmp_path / n), mode="r") for n in ("both.zarr", "right.zarr"))
+    n = both["data/stamp_ns"].shape[0]  # the grid spans the sides exported: the right's runs a step longer here
+    np.testing.assert_array_equal(right["data/stamp_ns"][:n], both["data/stamp_ns"][:])
+    for what in ("state", "action"):
+        names = right.attrs[f"{what}_names"]
+        assert names == [n for n in both.attrs[f"{what}_names"] if n.startswith("right/")]
+        cols = [both.attrs[f"{what}_names"].index(n) for n in names]
+        np.testing.assert_array_equal(right[f"data/{what}"][:n], both[f"data/{what}"][:][:, cols])
+    assert "data/tactile_force" not in right  # only the left hand has touch here
+    with pytest.raises(ExportError, match="--sides"):
+        export_zarr([sim_episode], tmp_path / "none.zarr", rate_hz=10, images=False, sides=("middle",))  # type: ignore[arg-type]
 
 
 def test_export_names_another_robots_joints_and_places_its_sensors_from_its_file(tmp_path: Path) -> None:
