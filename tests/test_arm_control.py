@@ -630,6 +630,28 @@ def test_the_hands_stop_just_outside_their_margin(arms) -> None:  # type: ignore
     assert all(st.refused_by is None for st in log["left"] if st.backoff == 1.0)
 
 
+def test_a_joint_target_towards_the_other_hand_is_stopped_and_the_check_named(arms) -> None:  # type: ignore[no-untyped-def]
+    """A policy's joint targets pass the same filter as a solved step, and say which check refused
+    (here the arm's own spheres, which the straight way in joint space brings together first)."""
+    left, q_right = arms["left"], Q_HANDOVER["right"]
+    fk = left.models.fine.T_world_ee
+    q = Q_HANDOVER["left"].copy()
+    into = fk(q_right)[:3, 3] - fk(q)[:3, 3]  # straight at the right hand
+    J = np.stack([(fk(q + 1e-6 * e)[:3, 3] - fk(q)[:3, 3]) / 1e-6 for e in np.eye(7)], axis=1)
+    q_target = q + np.linalg.pinv(J) @ into
+    steps = []
+    for _ in range(200):
+        st = left.step_joints(q, q_target, dt_s=1 / 30, q_other=q_right)
+        steps.append(st)
+        q = st.q_rad
+    s = left.config.safety
+    assert min(st.checks.hand_m for st in steps) >= s.hand_margin_m  # never inside a margin
+    assert min(st.checks.self_m for st in steps) >= s.margin_m
+    assert np.linalg.norm(q - q_target) > 0.05  # held short of the target
+    assert {st.refused_by for st in steps if st.backoff < 1.0} == {"self"}
+    assert all(st.refused_by is None for st in steps if st.backoff == 1.0)
+
+
 # ----------------------------------------------------------------------------- teleop
 def wrist(p: tuple[float, float, float], yaw: float = 0.0) -> np.ndarray:
     """An operator wrist, hand flat (palm down: x = -z world), fingers pointing along ``yaw``."""

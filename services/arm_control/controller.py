@@ -376,16 +376,19 @@ class ArmController:
         lo, hi = self.bounds(q_prev, dt_s, startup=False)
         q_goal = np.clip(q_target, lo, hi)
         c_prev, active_prev = self.checks(q_prev, other_fine)
-        t = 1.0
+        t, refused_by = 1.0, None  # (the first refusal is the whole step's)
         for _ in range(self.config.safety.filter_steps):
             q_try = q_prev + t * (q_goal - q_prev)
             c_try, act = self.checks(q_try, other_fine)
-            if self._acceptable(c_try, c_prev):
+            refusal = self._refusal(c_try, c_prev)
+            if refusal is None:
                 return ArmStep(q_try, None, c_try, t, False, act, float("nan"), float("nan"),
-                               notes=("clipped",) if not np.array_equal(q_goal, q_target) else ())
+                               notes=("clipped",) if not np.array_equal(q_goal, q_target) else (),
+                               refused_by=refused_by)
+            refused_by = refused_by or refusal
             t *= 0.5
         return ArmStep(q_prev.copy(), None, c_prev, 0.0, False, active_prev, float("nan"), float("nan"),
-                       notes=("no safe part of the way: hold",))
+                       notes=("no safe part of the way: hold",), refused_by=refused_by)
 
     def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float) -> np.ndarray:
         """This frame's goal: the target, or the pose that fraction of the way to it from

@@ -193,6 +193,8 @@ class ArmControl(Service[ArmControlConfig]):
                 self.counters.inc(per_side(s, Count.REJECTED_POLICY_TARGET))
             elif step.backoff < 1.0:
                 self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
+                if step.refused_by is not None:
+                    self.counters.inc(safety_backoff_by(s, step.refused_by))
             if "clipped" in step.notes:
                 self.counters.inc(per_side(s, Count.POLICY_CLIPPED))
             fresh.add(s)
