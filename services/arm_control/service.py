@@ -192,9 +192,7 @@ class ArmControl(Service[ArmControlConfig]):
             if step.notes and step.notes[0].startswith("target not"):
                 self.counters.inc(per_side(s, Count.REJECTED_POLICY_TARGET))
             elif step.backoff < 1.0:
-                self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
-                if step.refused_by is not None:
-                    self.counters.inc(safety_backoff_by(s, step.refused_by))
+                self._count_backoff(s, step)
             if "clipped" in step.notes:
                 self.counters.inc(per_side(s, Count.POLICY_CLIPPED))
             fresh.add(s)
@@ -209,6 +207,12 @@ class ArmControl(Service[ArmControlConfig]):
             # a side it has never driven while the other runs is a one-handed policy's: held, not a fault
             undriven = {s for s in stale if s not in self._policy_drove and self._policy_drove}
             self._publish_hold(-1, stale, undriven)
+
+    def _count_backoff(self, s: Side, step: ArmStep) -> None:
+        """A step the safety filter shortened, and the check that refused the whole of it."""
+        self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
+        if step.refused_by is not None:
+            self.counters.inc(safety_backoff_by(s, step.refused_by))
 
     def _sync_states(self) -> None:
         for s in SIDES:
@@ -270,9 +274,7 @@ class ArmControl(Service[ArmControlConfig]):
                 if step.rejected_solution:
                     self.counters.inc(per_side(s, Count.REJECTED_SOLUTION))
                 if step.backoff < 1.0:
-                    self.counters.inc(per_side(s, Count.SAFETY_BACKOFF))
-                    if step.refused_by is not None:
-                        self.counters.inc(safety_backoff_by(s, step.refused_by))
+                    self._count_backoff(s, step)
                 sf = self.config.safety
                 if out.startup[s] and step.pos_err_m < sf.reached_pos_m and step.rot_err_rad < sf.reached_rot_rad:
                     with self._lock:
