@@ -230,7 +230,9 @@ def _empties(cls: type[Message], n_bytes: int, field: str = "extra") -> bytes:
 def _cost(payload: bytes, cls: type[Message] | None) -> tuple[float, int]:
     """(CPU seconds, peak bytes allocated) of one decode (rejected, or accepted: the junk sits in
     an unknown field of a type whose fields are all optional). CPU time, not wall time: a loaded
-    machine's preemption is not the decoder's cost."""
+    machine's preemption is not the decoder's cost; and the least of three, as CPU time on a
+    loaded machine still swells (a CI run under the suite's load once took 0.32 s for what takes
+    0.06-0.11 s alone), while a decoder whose cost grew with the input would exceed it each time."""
 
     def once() -> None:
         try:
@@ -238,9 +240,11 @@ def _cost(payload: bytes, cls: type[Message] | None) -> tuple[float, int]:
         except DecodeError:
             pass
 
-    t0 = time.process_time()
-    once()
-    seconds = time.process_time() - t0
+    seconds = float("inf")
+    for _ in range(3):
+        t0 = time.process_time()
+        once()
+        seconds = min(seconds, time.process_time() - t0)
     tracemalloc.start()
     try:
         once()

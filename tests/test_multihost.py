@@ -244,6 +244,7 @@ def test_pipeline_across_two_hosts_survives_a_2s_partition(hosts: TwoHosts, tmp_
     # 2. Partition the hosts for 2 s while the arm is moving.
     t_down = time.time_ns()
     compute.sh("ip", "link", "set", hosts.veth_compute, "down")
+    t_cut = time.time_ns()  # the link is down once `ip` returns
     time.sleep(PARTITION_S)
     compute.sh("ip", "link", "set", hosts.veth_compute, "up")
     t_up = time.time_ns()
@@ -274,9 +275,11 @@ def test_pipeline_across_two_hosts_survives_a_2s_partition(hosts: TwoHosts, tmp_
     # crossed before the cut until the link came back, every applied target is the same: no
     # drift, no extrapolation. (Windows by robot-driver's own stamps and the robot host's
     # receive times: this 2-core machine may delay any one process.)
-    crossed = [r["t"] for r in rows if r["k"] == "command" and r["side"] == side and r["t"] < t_up]
-    last_cmd = max(crossed)
-    assert last_cmd < t_down + 0.3e9, "commands kept arriving through the partition"
+    crossed = [r for r in rows if r["k"] == "command" and r["side"] == side and r["t"] < t_up]
+    last_cmd = max(r["t"] for r in crossed)
+    # Nothing made after the cut crossed it: by the commands' own stamps, as the robot host's
+    # receive times lag by however long its observer waits for the CPU (0.48 s once in CI).
+    assert max(r["s"] for r in crossed) < t_cut, "commands kept arriving through the partition"
     frozen = q[(stamps > last_cmd + (WATCHDOG_S + 0.05) * 1e9) & (stamps < t_up)]
     assert len(frozen) > 10, "robot-driver stopped publishing during the partition"
     assert float(np.abs(frozen - frozen[0]).max()) < 1e-9
