@@ -120,9 +120,10 @@ def slerp(Ra: np.ndarray, Rb: np.ndarray, alpha: float) -> np.ndarray:
     angle = rotation_angle(R)
     if angle < 1e-9:
         return Rb.copy() if alpha >= 1 else Ra.copy()
-    if np.pi - angle < 1e-6:  # axis from the symmetric part at π
-        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
-        axis /= np.linalg.norm(axis)
+    if np.pi - angle < 1e-6:  # at π, (R + I) / 2 = axis axisᵀ: its largest column keeps the components'
+        B = (R + np.eye(3)) / 2  # relative signs (the diagonal alone loses them: a wrong axis, not Rb at 1)
+        axis = B[:, int(np.argmax(np.diag(B)))]
+        axis = axis / np.linalg.norm(axis)
     else:
         axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
     a = alpha * angle

@@ -98,3 +98,11 @@ def test_the_rotation_helpers_agree_with_one_another() -> None:
     q = quat_from_rpy(1.1, -0.4, 0.3)
     assert np.allclose(quat_to_matrix(q), R) and np.allclose(rpy_from_quat(q), (1.1, -0.4, 0.3))
     assert np.isclose(rotation_angle(slerp(np.eye(3), rot_z(0.8), 0.25)), 0.2)
+    # Half a turn apart (the task suite's reach from the xArm's home to the palm facing in is one),
+    # about an axis with components of both signs: the way ends at Rb and halves at π/2.
+    Ra = np.column_stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    for axis in ((1.0, -1.0, 0.0), (0.3, -0.5, 0.8), (0.0, 1.0, -2.0)):
+        Rb = Ra @ rot_axis_angle(np.array(axis), np.pi)
+        assert np.allclose(slerp(Ra, Rb, 1.0), Rb, atol=1e-6) and np.allclose(slerp(Ra, Rb, 0.0), Ra)
+        half = slerp(Ra, Rb, 0.5)
+        assert np.isclose(rotation_angle(Ra.T @ half), np.pi / 2) and np.isclose(rotation_angle(half.T @ Rb), np.pi / 2)
