@@ -959,6 +959,26 @@ def test_goal_speed_caps_how_far_each_frame_aims_but_the_arm_still_arrives() -> 
     assert errors[-1] < 1e-3 and errors[0] > 0.07
 
 
+def test_a_wide_turn_does_not_hold_the_hands_travel_back_unless_the_caps_are_coupled() -> None:
+    """The task suite's reach turns the hand half a turn while it travels: with one fraction for
+    both, the hand came within reach of its position a second after a baseline without caps did."""
+    fk = ArmController("left", fast_config()).models.fine.T_world_ee
+    T = fk(Q_HOME)
+    T[:3, 3] += [0.05, -0.03, 0.02]
+    T[:3, :3] = T[:3, :3] @ rot("x", 1.2)
+    pos_err = {}
+    for coupled in (False, True):
+        ctl = ArmController("left", fast_config(solver={"codegen": False, "goal_coupled": coupled}))
+        q = Q_HOME.copy()
+        for _ in range(45):  # 0.5 s: the travel (6 cm) fits at 0.25 m/s, the turn (1.2 rad) at 0.8 rad/s does not
+            st = ctl.step(q, T, dt_s=DT)
+            before, after = fk(q), fk(st.q_rad)
+            assert rotation_angle(before[:3, :3].T @ after[:3, :3]) <= 0.8 * DT + 1e-3  # the turn keeps its cap
+            q = st.q_rad
+        pos_err[coupled] = st.pos_err_m
+    assert pos_err[False] < 0.005 < 0.02 < pos_err[True], pos_err
+
+
 def test_within_a_hinges_reach_the_goal_is_the_target_itself() -> None:
     """(A goal a few millimetres off pulls too weakly to work the arm past a hinge.)"""
     capped, free = (ArmController("left", fast_config(solver={"codegen": False, "goal_speed_m_s": v,

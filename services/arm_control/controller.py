@@ -398,18 +398,20 @@ class ArmController:
         direction cuts the residual (a longer joint path, with self-motion)."""
         sc = self.config.solver
         dt = self._tick_s(dt_s)
-        alpha = 1.0
+        a_pos = a_rot = 1.0
         if sc.goal_speed_m_s is not None:
             d = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3]))
-            alpha = min(alpha, sc.goal_speed_m_s * dt / d) if d > 0 else alpha
+            a_pos = min(1.0, sc.goal_speed_m_s * dt / d) if d > 0 else 1.0
         if sc.goal_rot_speed_rad_s is not None:
             angle = rotation_angle(T_now[:3, :3].T @ T[:3, :3])
-            alpha = min(alpha, sc.goal_rot_speed_rad_s * dt / angle) if angle > 0 else alpha
-        if alpha >= 1.0:
+            a_rot = min(1.0, sc.goal_rot_speed_rad_s * dt / angle) if angle > 0 else 1.0
+        if sc.goal_coupled:
+            a_pos = a_rot = min(a_pos, a_rot)
+        if a_pos >= 1.0 and a_rot >= 1.0:
             return T
         G = np.eye(4)
-        G[:3, 3] = T_now[:3, 3] + alpha * (T[:3, 3] - T_now[:3, 3])
-        G[:3, :3] = slerp(T_now[:3, :3], T[:3, :3], alpha)
+        G[:3, 3] = T_now[:3, 3] + a_pos * (T[:3, 3] - T_now[:3, 3])
+        G[:3, :3] = slerp(T_now[:3, :3], T[:3, :3], a_rot)
         return G
 
     def _dls_step(self, q_prev: np.ndarray, T: np.ndarray, lo: np.ndarray, hi: np.ndarray,
