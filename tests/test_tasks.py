@@ -98,6 +98,33 @@ def test_the_operator_moves_a_robot_that_follows_it_through_every_step_to_each_g
     assert errors and min(errors) < 0.01  # it got the hand to the grasp pose (sway and tremor aside)
 
 
+def test_a_step_waits_for_the_sides_it_moves_not_for_a_hand_resting_off_its_goal() -> None:
+    """In the pour the left hand holds the bin while the right reaches: a left hand resting a few
+    centimetres off its goal (on the bin's rim, beyond what the operator's correction makes up) does not
+    hold up the right's steps."""
+    task = TASKS["pour"]
+    layout = task.layout_for(0)
+    op = ScriptedOperator(tremor_mm=0.0)
+    ee = {s: _pose(HOME_EE[s]) for s in SIDES}
+    op.observe(_world(0.0, ee, layout))
+    op.at(0.0, 0.0)
+    op.play(task.steps())
+    t = 0.0
+    while op.step_name != "grasp" and t < 60:
+        t += 1 / 90
+        scene = op.at(t, 0.0)
+        for s in SIDES:  # a robot that follows the wrist one to one, but the left hand stays 7 cm up
+            T_w = world_wrist_from_avp_anchor(scene.hand(s).T_avp_wrist, s)
+            p = HOME_EE[s] + (T_w[:3, 3] - REST[s]) + (np.array([0.0, 0.0, 0.07]) if s == "left" else 0.0)
+            ee[s] = _pose(p, T_w[:3, :3] @ PALM_DOWN.T)
+        op.observe(_world(t, ee, layout))
+    steps = {s.name: s for s in task.steps()}
+    took = {a: tb - ta for (a, ta), (_, tb) in zip(op.step_log, op.step_log[1:], strict=False)}
+    for name in ("reach", "descend"):  # the right's: the move, then a few ticks to within tolerance
+        assert took[name] < steps[name].move_s + steps[name].hold_s + 0.5, (name, took[name])
+    assert took["hold over"] > steps["hold over"].move_s + steps["hold over"].timeout_s  # the left's own step waits
+
+
 def test_the_hand_comes_down_beside_the_toy_and_slides_in_sideways_palm_in_with_the_thumb_out() -> None:
     """The side grasp's approach: the operator turns palm in high above, comes down beside the toy
     (its fingers and swung-out thumb clear of the body) and only then slides in; the thumb is out of

@@ -140,6 +140,7 @@ class ScriptedOperator:
         self._last_t: float | None = None
         self.finished = threading.Event()
         self.step_log: list[tuple[str, float]] = []
+        self._moving: tuple[Side, ...] = SIDES  # the sides the current step gives a goal
 
     # -- inputs
     def observe(self, world: World) -> None:
@@ -197,6 +198,7 @@ class ScriptedOperator:
         step = self._steps[self._k]
         self.step_log.append((step.name, t_s))
         goals = step.goals(world)
+        self._moving = tuple(s for s in SIDES if goals.get(s) is not None) or SIDES
         for s in SIDES:  # a step only ends after its move: the previous goal is where each side is
             side = self._sides[s]
             side.start = side.goal
@@ -221,7 +223,9 @@ class ScriptedOperator:
             return
         step = self._steps[self._k]
         moved = t_s - self._t_step >= step.move_s
-        errors = [float(np.linalg.norm(self._sides[s].goal.p_m - world.ee(s)[:3, 3])) for s in SIDES]
+        # (a side this step does not move keeps its goal but is not waited for: in the pour the
+        # left hand resting on the bin 3-6 cm off its goal timed out every step of the right's)
+        errors = [float(np.linalg.norm(self._sides[s].goal.p_m - world.ee(s)[:3, 3])) for s in self._moving]
         if moved and step.tol_m is not None:  # look and correct: the robot hand should be at the goal now
             # (steps without a tolerance press on something: their error is the point)
             for s in SIDES:
