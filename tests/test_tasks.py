@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ from bunny_services.tools.eval.suite import (
     TOY_GRASP_M,
     TOY_HALF_HEIGHT_M,
     Grasp,
+    Task,
 )
 from bunny_services.tools.visionpro_sim.scripts import PALM_DOWN
 
@@ -72,25 +74,35 @@ def test_objects_a_layout_does_not_name_are_parked_off_the_table() -> None:
         assert (p[2] < -0.5) == (name != "carton"), name
 
 
-def test_the_operator_moves_a_robot_that_follows_it_through_every_step_to_each_goal() -> None:
-    """A robot that maps the operator's wrist motion one to one (what arm-control does once
-    engaged) ends each step within tolerance of the step's goal, and the script finishes."""
-    task = TASKS["pick-place"]
-    layout = task.layout_for(0)
+def _following_robot(task: Task, layout: dict, offset_m: dict[str, np.ndarray] | None = None,
+                     ) -> Iterator[tuple[ScriptedOperator, dict[str, np.ndarray]]]:
+    """Plays ``task`` to a robot whose ee follows the operator's wrist motion one to one since the
+    engage pose (what arm-control does once engaged), ``offset_m`` added per side; yields the
+    operator and the ee poses every 1/90 s until the script finishes (at most 60 s)."""
     op = ScriptedOperator(tremor_mm=0.0)
     ee = {s: _pose(HOME_EE[s]) for s in SIDES}
     op.observe(_world(0.0, ee, layout))
     op.at(0.0, 0.0)
     op.play(task.steps())
-    t, errors = 0.0, []
+    t = 0.0
     while not op.finished.is_set() and t < 60:
         t += 1 / 90
         scene = op.at(t, 0.0)
-        for s in SIDES:  # the robot ee follows the wrist's motion since the engage pose
+        for s in SIDES:
             T_w = world_wrist_from_avp_anchor(scene.hand(s).T_avp_wrist, s)
-            p = HOME_EE[s] + (T_w[:3, 3] - REST[s])
+            p = HOME_EE[s] + (T_w[:3, 3] - REST[s]) + (offset_m or {}).get(s, 0.0)
             ee[s] = _pose(p, T_w[:3, :3] @ PALM_DOWN.T)
         op.observe(_world(t, ee, layout))
+        yield op, ee
+
+
+def test_the_operator_moves_a_robot_that_follows_it_through_every_step_to_each_goal() -> None:
+    """A robot that maps the operator's wrist motion one to one (what arm-control does once
+    engaged) ends each step within tolerance of the step's goal, and the script finishes."""
+    task = TASKS["pick-place"]
+    layout = task.layout_for(0)
+    errors = []
+    for op, ee in _following_robot(task, layout):
         if op.step_name == "grasp":
             errors.append(np.linalg.norm(ee["right"][:3, 3] - (layout["toy"][0] + TOY_GRASP_M)))
     assert op.finished.is_set(), op.step_name
@@ -103,21 +115,9 @@ def test_a_step_waits_for_the_sides_it_moves_not_for_a_hand_resting_off_its_goal
     centimetres off its goal (on the bin's rim, beyond what the operator's correction makes up) does not
     hold up the right's steps."""
     task = TASKS["pour"]
-    layout = task.layout_for(0)
-    op = ScriptedOperator(tremor_mm=0.0)
-    ee = {s: _pose(HOME_EE[s]) for s in SIDES}
-    op.observe(_world(0.0, ee, layout))
-    op.at(0.0, 0.0)
-    op.play(task.steps())
-    t = 0.0
-    while op.step_name != "grasp" and t < 60:
-        t += 1 / 90
-        scene = op.at(t, 0.0)
-        for s in SIDES:  # a robot that follows the wrist one to one, but the left hand stays 7 cm up
-            T_w = world_wrist_from_avp_anchor(scene.hand(s).T_avp_wrist, s)
-            p = HOME_EE[s] + (T_w[:3, 3] - REST[s]) + (np.array([0.0, 0.0, 0.07]) if s == "left" else 0.0)
-            ee[s] = _pose(p, T_w[:3, :3] @ PALM_DOWN.T)
-        op.observe(_world(t, ee, layout))
+    for op, _ee in _following_robot(task, task.layout_for(0), {"left": np.array([0.0, 0.0, 0.07])}):
+        if op.step_name == "grasp":  # (the left hand stays 7 cm up)
+            break
     steps = {s.name: s for s in task.steps()}
     took = {a: tb - ta for (a, ta), (_, tb) in zip(op.step_log, op.step_log[1:], strict=False)}
     for name in ("reach", "descend"):  # the right's: the move, then a few ticks to within tolerance
