@@ -391,9 +391,9 @@ class ArmController:
                        notes=("no safe part of the way: hold",), refused_by=refused_by)
 
     def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float) -> np.ndarray:
-        """This frame's goal: the target, or the pose that fraction of the way to it from
-        ``T_now`` (position and rotation alike, so the hand keeps the operator's coordination)
-        which the goal speeds allow. A target beyond one frame's joint bounds otherwise gets a
+        """This frame's goal: the target, or the pose the fractions of the way to it from ``T_now``
+        which the goal speeds allow (coupled: the smaller for position and rotation alike, so the
+        hand keeps the operator's coordination). A target beyond one frame's joint bounds otherwise gets a
         box-constrained best fit every frame, whose joints run at their caps in whatever
         direction cuts the residual (a longer joint path, with self-motion)."""
         sc = self.config.solver
