@@ -547,6 +547,7 @@ def test_the_safety_filters_measurements_equal_the_plain_numpy_reference(codegen
             assert got.active == want.active
             assert np.abs(got.J - want.J).max() < 1e-12 and np.abs(got.T_world_ee - want.T_world_ee).max() < 1e-12
             assert np.abs(got.fine_world - want.fine_world).max() < 1e-12
+            assert np.abs(got.coarse_world - want.coarse_world).max() < 1e-12
             J, T = measure.ee(q)
             assert np.abs(J - want.J).max() < 1e-12 and np.abs(T - want.T_world_ee).max() < 1e-12
             actives.append(want.active)
@@ -628,6 +629,23 @@ def test_the_hands_stop_just_outside_their_margin(arms) -> None:  # type: ignore
     refused = {st.refused_by for st in log["left"] if st.backoff < 1.0}
     assert refused <= {"hand"}, refused
     assert all(st.refused_by is None for st in log["left"] if st.backoff == 1.0)
+
+
+def test_beside_the_other_arm_the_caps_stay_coupled(arms) -> None:  # type: ignore[no-untyped-def]
+    """Capped apart (the default), the travel does not wait for a wide turn in free space. Within
+    the solver's hinge against the other arm they stay coupled: apart, the hand stalled 0.7 mm
+    further from its target beside the other hand, and uncapped there it pushed that hand away."""
+    left, coupled = arms["left"], ArmController("left", fast_config(solver={"codegen": False, "goal_coupled": True}))
+    assert not left.config.solver.goal_coupled
+    log = _left_hand_rises(arms, (0.0, -0.05, 0.10))
+    q, q_right = log["left"][-1].q_rad, log["right"][-1].q_rad
+    T = left.models.fine.T_world_ee(q)
+    T[:3, 3] += [0.0, 0.0, 0.03]
+    T[:3, :3] = T[:3, :3] @ rot("x", 1.2)  # a wide turn: its cap is the smaller fraction
+    assert left.checks(q, left.other_spheres(q_right)[0])[1] == 0  # no fine pair near: the goal is capped
+    assert np.array_equal(left.step(q, T, dt_s=DT, q_other=q_right).q_rad,
+                          coupled.step(q, T, dt_s=DT, q_other=q_right).q_rad)
+    assert not np.allclose(left.step(q, T, dt_s=DT).q_rad, coupled.step(q, T, dt_s=DT).q_rad)  # alone: apart
 
 
 def test_a_joint_target_towards_the_other_hand_is_stopped_and_the_check_named(arms) -> None:  # type: ignore[no-untyped-def]

@@ -50,6 +50,7 @@ class Measurement:
     J: np.ndarray  # (6, joints) world-aligned geometric Jacobian at the ee
     T_world_ee: np.ndarray  # (4, 4)
     fine_world: np.ndarray  # (n, 4) this arm's fine spheres x, y, z, r (world): what was measured
+    coarse_world: np.ndarray  # (k, 4) its coarse spheres (world): the solver's cost set at the same q
 
 
 def on_hand(models: ArmModels) -> np.ndarray:
@@ -81,8 +82,9 @@ def reference_measure(models: ArmModels, q: np.ndarray, other_fine: np.ndarray |
         hand = _hand_pairs(models, other)
         d_other, d_hand = d[~hand], d[hand]
     active = int((d_self < act_m).sum() + (d_env < act_env_m).sum() + (d_other < act_m).sum())
+    coarse = np.c_[models.coarse.centers_world(q), models.coarse.radii_m]
     return Measurement(float(d_self.min()), float(d_other.min()), float(d_env.min()), float(d_hand.min()),
-                       active, kin.jac(q), kin.T_world_ee(q), np.c_[C, r])
+                       active, kin.jac(q), kin.T_world_ee(q), np.c_[C, r], coarse)
 
 
 def _geometry_function(models: ArmModels) -> ca.Function:
@@ -152,10 +154,11 @@ class Measure:
         return cls(models, geometry, False, other=other)
 
     def __call__(self, q: np.ndarray, other_fine: np.ndarray | None, act_m: float, act_env_m: float) -> Measurement:
-        fine, _, J, p, R = self._geometry(q)
+        fine, coarse, J, p, R = self._geometry(q)
         if self._kernel is not None:
             self_m, other_m, env_m, hand_m, active = self._kernel(fine, other_fine, act_m, act_env_m)
-            return Measurement(self_m, other_m, env_m, hand_m, active, J, _pose(p, R), np.asarray(fine).T)
+            return Measurement(self_m, other_m, env_m, hand_m, active, J, _pose(p, R), np.asarray(fine).T,
+                               np.asarray(coarse).T)
         C = np.asarray(fine)[:3].T  # (n, 3); np.asarray: the uncompiled fallback returns DMs
         sq = np.einsum("ij,ij->i", C, C)
         d_self = np.sqrt(np.maximum((sq[:, None] + sq[None, :] - 2.0 * (C @ C.T)).take(self._self_flat), 0.0))
@@ -175,7 +178,7 @@ class Measure:
             other_m, hand_m = float(d_other.min()), float(d_hand.min())
             active += int(np.count_nonzero(d_other < act_m))
         return Measurement(float(d_self.min()), other_m, min(float(d_box.min()), float(d_floor.min())), hand_m,
-                           int(active), np.asarray(J), _pose(p, R), np.asarray(fine).T)
+                           int(active), np.asarray(J), _pose(p, R), np.asarray(fine).T, np.asarray(coarse).T)
 
     def ee(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J (6, 7), T_world_ee (4, 4)) at ``q``: the same kinematics, without the distances."""

@@ -112,9 +112,11 @@ class SolverConfig(_Strict):
                                          "each frame's goal is the pose on the way from the current ee to the target "
                                          "no further than this speed allows [m/s] (None: no cap)")
     goal_rot_speed_rad_s: float | None = Field(default=0.8, gt=0, description="… and this turning speed [rad/s]")
-    goal_coupled: bool = Field(default=True, description="true: the smaller of the two fractions of the way "
+    goal_coupled: bool = Field(default=False, description="true: the smaller of the two fractions of the way "
                                "applies to both (the hand keeps the operator's coordination, but a wide turn "
-                               "holds the hand's travel back to the turn's pace); false: each its own")
+                               "holds the hand's travel back to the turn's pace); false: each its own, "
+                               "except near the other arm (within the solver's hinge against it), where "
+                               "they stay coupled")
     max_iter: int = Field(default=10, ge=1, le=200)
     tol: float = Field(default=1e-6, gt=0)
     cache_dir: str | None = Field(default=None, description="compiled solvers "

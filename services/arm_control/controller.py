@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -127,6 +128,17 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig, robot: str = DEFA
     return _SOLVERS[key], spec
 
 
+def _coarse_activations(models: ArmModels, other: ArmModels, act_m: float, act_hand_m: float) -> np.ndarray:
+    """(moving coarse spheres, the other arm's coarse ones): where the solver's hinge against the
+    other arm starts for each pair (arm to arm, a hand to the other's arm; -inf: hand to hand,
+    which the coarse spheres leave to the fine ones), as in the objective."""
+    mine, theirs = models.coarse.model, other.coarse.model
+    hand_mine = np.array([mine.spheres[i].body == mine.hand_body for i in models.moving_coarse], dtype=bool)
+    hand_theirs = np.array([s.body == theirs.hand_body for s in theirs.spheres], dtype=bool)
+    hands = hand_mine[:, None].astype(int) + hand_theirs[None, :]
+    return np.where(hands == 0, act_m, np.where(hands == 1, act_hand_m, -np.inf))
+
+
 def has_hands_hinge(terms: Terms) -> bool:
     return terms.collision and terms.collision_form == "hinge"
 
@@ -213,7 +225,10 @@ class ArmController:
         self._act_hands_m = s.hand_margin_m + s.hands_activation_m
         self._hands_near_m = self._act_hands_m + HANDS_NEAR_SLACK_M
         self._my_hand = hand_spheres(self.models)
-        self._other_hand = hand_spheres(arm_models("right" if side == "left" else "left", config.robot))
+        other = arm_models("right" if side == "left" else "left", config.robot)
+        self._other_hand = hand_spheres(other)
+        self._coarse_mv = self.models.moving_coarse
+        self._coarse_act_other = _coarse_activations(self.models, other, self._act_m, self._act_hand_m)
 
     @property
     def solvers(self) -> tuple[NlpSolver, ...]:
@@ -325,7 +340,8 @@ class ArmController:
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
         # (in free space only: near a hinge, a goal a few millimetres off would pull too weakly
         # to work the arm past it, and it stalled there in the pour task)
-        T_goal = self._goal(T_prev, T, dt_s) if active_prev == 0 else T
+        T_goal = (self._goal(T_prev, T, dt_s, lambda: self._near_other_arm(m_prev.coarse_world, other_coarse))
+                  if active_prev == 0 else T)
         solver, spec = (self.solver_hands if self.solver_hands is not None and c_prev.hand_m < self._hands_near_m
                         else (self.solver, self.spec))
         k = spec.n_other_hand
@@ -390,12 +406,25 @@ class ArmController:
         return ArmStep(q_prev.copy(), None, c_prev, 0.0, False, active_prev, float("nan"), float("nan"),
                        notes=("no safe part of the way: hold",), refused_by=refused_by)
 
-    def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float) -> np.ndarray:
+    def _near_other_arm(self, coarse_world: np.ndarray, other_coarse: np.ndarray | None) -> bool:
+        """Whether a pair of the solver's hinge against the other arm is within its activation
+        (coarse spheres: they reach the other arm's ~4 cm before the fine ones that ``active`` counts)."""
+        if other_coarse is None:
+            return False
+        mine = coarse_world[self._coarse_mv]
+        d = (np.linalg.norm(mine[:, None, :3] - other_coarse[None, :, :3], axis=-1)
+             - mine[:, None, 3] - other_coarse[None, :, 3])
+        return bool(np.any(d < self._coarse_act_other))
+
+    def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float,
+              near_other_arm: Callable[[], bool] = lambda: False) -> np.ndarray:
         """This frame's goal: the target, or the pose the fractions of the way to it from ``T_now``
-        which the goal speeds allow (coupled: the smaller for position and rotation alike, so the
-        hand keeps the operator's coordination). A target beyond one frame's joint bounds otherwise gets a
-        box-constrained best fit every frame, whose joints run at their caps in whatever
-        direction cuts the residual (a longer joint path, with self-motion)."""
+        which the goal speeds allow. Coupled (``solver.goal_coupled``, or beside the other arm, asked
+        only where the fractions differ): the smaller fraction for position and rotation alike, so
+        the hand keeps the operator's coordination; apart, the travel does not wait for a wide turn.
+        A target beyond one frame's joint bounds otherwise gets a box-constrained best fit every
+        frame, whose joints run at their caps in whatever direction cuts the residual (a longer
+        joint path, with self-motion)."""
         sc = self.config.solver
         dt = self._tick_s(dt_s)
         a_pos = a_rot = 1.0
@@ -405,7 +434,7 @@ class ArmController:
         if sc.goal_rot_speed_rad_s is not None:
             angle = rotation_angle(T_now[:3, :3].T @ T[:3, :3])
             a_rot = min(1.0, sc.goal_rot_speed_rad_s * dt / angle) if angle > 0 else 1.0
-        if sc.goal_coupled:
+        if a_pos != a_rot and (sc.goal_coupled or near_other_arm()):
             a_pos = a_rot = min(a_pos, a_rot)
         if a_pos >= 1.0 and a_rot >= 1.0:
             return T
