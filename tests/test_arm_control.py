@@ -960,7 +960,8 @@ def test_the_solver_steers_a_hand_around_the_other_instead_of_into_the_filters_f
 # ----------------------------------------------------------------------------- goal speed
 def test_goal_speed_caps_how_far_each_frame_aims_but_the_arm_still_arrives() -> None:
     ctl = ArmController("left", fast_config(solver={"codegen": False, "goal_speed_m_s": 0.2,
-                                                    "goal_rot_speed_rad_s": 0.5}))
+                                                    "goal_rot_speed_rad_s": 0.5,
+                                                    "goal_rot_speed_max_rad_s": None}))  # (the fixed cap)
     fk = ctl.models.fine.T_world_ee
     T = fk(Q_HOME)
     T[:3, 3] += [0.06, -0.04, 0.03]
@@ -995,6 +996,24 @@ def test_a_wide_turn_does_not_hold_the_hands_travel_back_unless_the_caps_are_cou
             q = st.q_rad
         pos_err[coupled] = st.pos_err_m
     assert pos_err[False] < 0.005 < 0.02 < pos_err[True], pos_err
+
+
+def test_a_turn_the_joints_have_room_for_runs_above_the_turn_cap() -> None:
+    """The pour's tilt turns the hand about its fingers' axis (joint 7's, capped at 1.5 rad/s) at up
+    to 1.26 rad/s: at the 0.8 rad/s cap the cup tipped 0.6 s after the baseline's. Where the joints'
+    bounds leave room once the travel has its share, the cap rises to ``goal_rot_speed_max_rad_s``."""
+    T = ArmController("left", fast_config()).models.fine.T_world_ee(Q_HOME + np.r_[np.zeros(6), 1.0])
+    turned = {}
+    for w_max in (None, 1.5):
+        ctl = ArmController("left", fast_config(solver={"codegen": False, "goal_rot_speed_max_rad_s": w_max}))
+        fk, q = ctl.models.fine.T_world_ee, Q_HOME.copy()
+        for _ in range(45):  # 0.5 s
+            st = ctl.step(q, T, dt_s=DT)
+            rate = rotation_angle(fk(q)[:3, :3].T @ fk(st.q_rad)[:3, :3]) / DT
+            assert rate <= (w_max or 0.8) + 0.05  # (the solver's fit about the goal)
+            q = st.q_rad
+        turned[w_max] = 1.0 - st.rot_err_rad
+    assert turned[None] < 0.8 * 0.5 + 0.03 and turned[1.5] > 0.55, turned
 
 
 def test_within_a_hinges_reach_the_goal_is_the_target_itself() -> None:

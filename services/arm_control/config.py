@@ -112,6 +112,10 @@ class SolverConfig(_Strict):
                                          "each frame's goal is the pose on the way from the current ee to the target "
                                          "no further than this speed allows [m/s] (None: no cap)")
     goal_rot_speed_rad_s: float | None = Field(default=0.8, gt=0, description="… and this turning speed [rad/s]")
+    goal_rot_speed_max_rad_s: float | None = Field(default=1.5, gt=0, description="the turning speed rises "
+                                                   "from goal_rot_speed_rad_s up to this where the joints' bounds "
+                                                   "leave room this tick once the travel has its share [rad/s] "
+                                                   "(None: it does not)")
     goal_coupled: bool = Field(default=False, description="true: the smaller of the two fractions of the way "
                                "applies to both (the hand keeps the operator's coordination, but a wide turn "
                                "holds the hand's travel back to the turn's pace); false: each its own, "

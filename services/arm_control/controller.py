@@ -45,6 +45,9 @@ from .solver import CODEGEN_VERSION, NlpSolver, SolveOutput
 
 #: Coarse pairs that never come closer than this are left out of the optimisation (speed).
 COARSE_NEVER_CLOSE_M = 0.2
+#: Damping of the least-squares estimate of a turn's joint rates (rad/s per m/s or rad/s): keeps
+#: it bounded near a singularity, where the estimate says little room is left.
+TURN_ROOM_DAMPING = 0.01
 #: The other hand's fine spheres the hand-to-hand hinge sees: those nearest this hand at the
 #: tick's start. A tick moves a hand a few millimetres, so the nearest few are the ones a step can
 #: bring within the margin; all of them (28-46 a hand) would be ~1,000-2,000 pairs in the solver.
@@ -340,7 +343,8 @@ class ArmController:
                    "paper_rot": w.paper_rot_per_rad, "paper_col": w.paper_col_m, "paper_eps": w.paper_col_eps_m}
         # (in free space only: near a hinge, a goal a few millimetres off would pull too weakly
         # to work the arm past it, and it stalled there in the pour task)
-        T_goal = (self._goal(T_prev, T, dt_s, lambda: self._near_other_arm(m_prev.coarse_world, other_coarse))
+        T_goal = (self._goal(T_prev, T, dt_s, lambda: self._near_other_arm(m_prev.coarse_world, other_coarse),
+                             lambda dp, R_err: self._turn_room_rad(m_prev.J, q_prev, lo, hi, dp, R_err))
                   if active_prev == 0 else T)
         solver, spec = (self.solver_hands if self.solver_hands is not None and c_prev.hand_m < self._hands_near_m
                         else (self.solver, self.spec))
@@ -416,8 +420,24 @@ class ArmController:
              - mine[:, None, 3] - other_coarse[None, :, 3])
         return bool(np.any(d < self._coarse_act_other))
 
+    def _turn_room_rad(self, J: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, dp_m: np.ndarray,
+                       R_err: np.ndarray) -> float:
+        """How far [rad] the hand can turn about ``R_err``'s axis this tick within the joints' bounds
+        ``lo``..``hi`` once the travel ``dp_m`` has its share (damped least squares at ``q``: the
+        travel's joint step first, the turn with what each joint's bound leaves of it)."""
+        axis = np.array([R_err[2, 1] - R_err[1, 2], R_err[0, 2] - R_err[2, 0], R_err[1, 0] - R_err[0, 1]])
+        n = float(np.linalg.norm(axis))
+        if n < 1e-9:
+            return float("inf")
+        P = J.T @ np.linalg.inv(J @ J.T + TURN_ROOM_DAMPING**2 * np.eye(6))
+        dq_travel, dq_turn = P[:, :3] @ dp_m, P[:, 3:] @ (axis / n)  # rad, rad per rad
+        turns = np.abs(dq_turn) > 1e-12
+        room = np.where(dq_turn > 0, hi - q - dq_travel, lo - q - dq_travel)[turns] / dq_turn[turns]
+        return max(0.0, float(np.min(room))) if room.size else float("inf")
+
     def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float,
-              near_other_arm: Callable[[], bool] = lambda: False) -> np.ndarray:
+              near_other_arm: Callable[[], bool] = lambda: False,
+              turn_room: Callable[[np.ndarray, np.ndarray], float] | None = None) -> np.ndarray:
         """This frame's goal: the target, or the pose the fractions of the way to it from ``T_now``
         which the goal speeds allow. Coupled (``solver.goal_coupled``, or beside the other arm, asked
         only where the fractions differ): the smaller fraction for position and rotation alike, so
@@ -433,7 +453,11 @@ class ArmController:
             a_pos = min(1.0, sc.goal_speed_m_s * dt / d) if d > 0 else 1.0
         if sc.goal_rot_speed_rad_s is not None:
             angle = rotation_angle(T_now[:3, :3].T @ T[:3, :3])
-            a_rot = min(1.0, sc.goal_rot_speed_rad_s * dt / angle) if angle > 0 else 1.0
+            w_max = sc.goal_rot_speed_rad_s
+            if sc.goal_rot_speed_max_rad_s is not None and turn_room is not None and angle > 0:
+                room_rad = turn_room(a_pos * (T[:3, 3] - T_now[:3, 3]), T[:3, :3] @ T_now[:3, :3].T)
+                w_max = max(w_max, min(sc.goal_rot_speed_max_rad_s, room_rad / dt))
+            a_rot = min(1.0, w_max * dt / angle) if angle > 0 else 1.0
         if a_pos != a_rot and (sc.goal_coupled or near_other_arm()):
             a_pos = a_rot = min(a_pos, a_rot)
         if a_pos >= 1.0 and a_rot >= 1.0:
