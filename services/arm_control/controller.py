@@ -454,7 +454,7 @@ class ArmController:
         if sc.goal_rot_speed_rad_s is not None:
             angle = rotation_angle(T_now[:3, :3].T @ T[:3, :3])
             w_max = sc.goal_rot_speed_rad_s
-            if sc.goal_rot_speed_max_rad_s is not None and turn_room is not None and angle > 0:
+            if sc.goal_rot_speed_max_rad_s is not None and turn_room is not None and angle > w_max * dt:  # (binds)
                 room_rad = turn_room(a_pos * (T[:3, 3] - T_now[:3, 3]), T[:3, :3] @ T_now[:3, :3].T)
                 w_max = max(w_max, min(sc.goal_rot_speed_max_rad_s, room_rad / dt))
             a_rot = min(1.0, w_max * dt / angle) if angle > 0 else 1.0
