@@ -114,18 +114,23 @@ def rotation_angle(R: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
 
 
-def slerp(Ra: np.ndarray, Rb: np.ndarray, alpha: float) -> np.ndarray:
-    """Ra -> Rb by the fraction ``alpha`` of their relative rotation (axis-angle, Rodrigues)."""
-    R = Ra.T @ Rb
+def rotation_axis_angle(R: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """(unit axis, angle in 0..π) of the rotation matrix ``R``; the axis is None below 1e-9 rad."""
     angle = rotation_angle(R)
     if angle < 1e-9:
-        return Rb.copy() if alpha >= 1 else Ra.copy()
+        return None, angle
     if np.pi - angle < 1e-6:  # at π, (R + I) / 2 = axis axisᵀ: its largest column keeps the components'
         B = (R + np.eye(3)) / 2  # relative signs (the diagonal alone loses them: a wrong axis, not Rb at 1)
         axis = B[:, int(np.argmax(np.diag(B)))]
-        axis = axis / np.linalg.norm(axis)
-    else:
-        axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
+        return axis / np.linalg.norm(axis), angle
+    return np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle)), angle
+
+
+def slerp(Ra: np.ndarray, Rb: np.ndarray, alpha: float) -> np.ndarray:
+    """Ra -> Rb by the fraction ``alpha`` of their relative rotation (axis-angle, Rodrigues)."""
+    axis, angle = rotation_axis_angle(Ra.T @ Rb)
+    if axis is None:
+        return Rb.copy() if alpha >= 1 else Ra.copy()
     a = alpha * angle
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return Ra @ (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K)  # as Rodrigues (a degenerate axis: Ra, not NaN)

@@ -59,6 +59,12 @@ def on_hand(models: ArmModels) -> np.ndarray:
     return np.array([s.body == m.hand_body for s in m.spheres], dtype=bool)
 
 
+def coarse_on_hand(models: ArmModels) -> np.ndarray:
+    """(coarse spheres,): True where the sphere is on the hand."""
+    m = models.coarse.model
+    return np.array([s.body == m.hand_body for s in m.spheres], dtype=bool)
+
+
 def _hand_pairs(models: ArmModels, other: ArmModels | None = None) -> np.ndarray:
     """(moving fine spheres, fine spheres of the other arm): True where both are on the hand
     (``other`` None: the other arm's spheres have this arm's layout, as the project's robot's)."""

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from bunny.frames import rotation_angle, slerp
+from bunny.frames import rotation_angle, rotation_axis_angle, slerp
 from bunny.messages import Side
 from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
 from bunny.robots.robotfile import load_robot
@@ -30,7 +30,7 @@ from bunny.robots.spheres import STRUCTURAL_PAIR_M
 from bunny.service import DEFAULT_ROBOT
 from bunny.stat_names import SafetyCheck
 
-from .checks import Measure, Measurement, on_hand
+from .checks import Measure, Measurement, coarse_on_hand, on_hand
 from .config import ArmControlConfig, SolverConfig, Terms
 from .kinematics import (
     ArmKinematics,
@@ -107,8 +107,7 @@ def get_solver(side: Side, terms: Terms, solver: SolverConfig, robot: str = DEFA
     background build waits for that one."""
     models = arm_models(side, robot)
     other = arm_models("right" if side == "left" else "left", robot)
-    other_hand = () if robot == DEFAULT_ROBOT or not terms.collision else tuple(
-        s.body == other.coarse.model.hand_body for s in other.coarse.model.spheres)
+    other_hand = () if robot == DEFAULT_ROBOT or not terms.collision else tuple(coarse_on_hand(other).tolist())
     n_other_hand = min(HAND_HINGE_SPHERES, len(hand_spheres(other))) if hands and has_hands_hinge(terms) else 0
     spec = ProblemSpec(side, terms.collision, terms.environment, terms.singularity, terms.ik_form,
                        terms.collision_form, n_other=len(other.coarse.model.spheres) if terms.collision else 0,
@@ -135,10 +134,7 @@ def _coarse_activations(models: ArmModels, other: ArmModels, act_m: float, act_h
     """(moving coarse spheres, the other arm's coarse ones): where the solver's hinge against the
     other arm starts for each pair (arm to arm, a hand to the other's arm; -inf: hand to hand,
     which the coarse spheres leave to the fine ones), as in the objective."""
-    mine, theirs = models.coarse.model, other.coarse.model
-    hand_mine = np.array([mine.spheres[i].body == mine.hand_body for i in models.moving_coarse], dtype=bool)
-    hand_theirs = np.array([s.body == theirs.hand_body for s in theirs.spheres], dtype=bool)
-    hands = hand_mine[:, None].astype(int) + hand_theirs[None, :]
+    hands = coarse_on_hand(models)[models.moving_coarse][:, None].astype(int) + coarse_on_hand(other)[None, :]
     return np.where(hands == 0, act_m, np.where(hands == 1, act_hand_m, -np.inf))
 
 
@@ -230,7 +226,6 @@ class ArmController:
         self._my_hand = hand_spheres(self.models)
         other = arm_models("right" if side == "left" else "left", config.robot)
         self._other_hand = hand_spheres(other)
-        self._coarse_mv = self.models.moving_coarse
         self._coarse_act_other = _coarse_activations(self.models, other, self._act_m, self._act_hand_m)
 
     @property
@@ -415,7 +410,7 @@ class ArmController:
         (coarse spheres: they reach the other arm's ~4 cm before the fine ones that ``active`` counts)."""
         if other_coarse is None:
             return False
-        mine = coarse_world[self._coarse_mv]
+        mine = coarse_world[self.models.moving_coarse]
         d = (np.linalg.norm(mine[:, None, :3] - other_coarse[None, :, :3], axis=-1)
              - mine[:, None, 3] - other_coarse[None, :, 3])
         return bool(np.any(d < self._coarse_act_other))
@@ -425,19 +420,17 @@ class ArmController:
         """How far [rad] the hand can turn about ``R_err``'s axis this tick within the joints' bounds
         ``lo``..``hi`` once the travel ``dp_m`` has its share (damped least squares at ``q``: the
         travel's joint step first, the turn with what each joint's bound leaves of it)."""
-        axis = np.array([R_err[2, 1] - R_err[1, 2], R_err[0, 2] - R_err[2, 0], R_err[1, 0] - R_err[0, 1]])
-        n = float(np.linalg.norm(axis))
-        if n < 1e-9:
+        axis, _ = rotation_axis_angle(R_err)
+        if axis is None:
             return float("inf")
         P = J.T @ np.linalg.inv(J @ J.T + TURN_ROOM_DAMPING**2 * np.eye(6))
-        dq_travel, dq_turn = P[:, :3] @ dp_m, P[:, 3:] @ (axis / n)  # rad, rad per rad
+        dq_travel, dq_turn = P[:, :3] @ dp_m, P[:, 3:] @ axis  # rad, rad per rad
         turns = np.abs(dq_turn) > 1e-12
         room = np.where(dq_turn > 0, hi - q - dq_travel, lo - q - dq_travel)[turns] / dq_turn[turns]
         return max(0.0, float(np.min(room))) if room.size else float("inf")
 
-    def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float,
-              near_other_arm: Callable[[], bool] = lambda: False,
-              turn_room: Callable[[np.ndarray, np.ndarray], float] | None = None) -> np.ndarray:
+    def _goal(self, T_now: np.ndarray, T: np.ndarray, dt_s: float, near_other_arm: Callable[[], bool],
+              turn_room: Callable[[np.ndarray, np.ndarray], float]) -> np.ndarray:
         """This frame's goal: the target, or the pose the fractions of the way to it from ``T_now``
         which the goal speeds allow. Coupled (``solver.goal_coupled``, or beside the other arm, asked
         only where the fractions differ): the smaller fraction for position and rotation alike, so
@@ -454,7 +447,7 @@ class ArmController:
         if sc.goal_rot_speed_rad_s is not None:
             angle = rotation_angle(T_now[:3, :3].T @ T[:3, :3])
             w_max = sc.goal_rot_speed_rad_s
-            if sc.goal_rot_speed_max_rad_s is not None and turn_room is not None and angle > w_max * dt:  # (binds)
+            if sc.goal_rot_speed_max_rad_s is not None and angle > w_max * dt:  # (where the cap binds)
                 room_rad = turn_room(a_pos * (T[:3, 3] - T_now[:3, 3]), T[:3, :3] @ T_now[:3, :3].T)
                 w_max = max(w_max, min(sc.goal_rot_speed_max_rad_s, room_rad / dt))
             a_rot = min(1.0, w_max * dt / angle) if angle > 0 else 1.0
