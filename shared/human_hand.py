@@ -109,6 +109,9 @@ def _frame_along(z: np.ndarray, x_hint: np.ndarray) -> np.ndarray:
 _THUMB_REST: Final = _frame_along(_THUMB_REST_DIR, np.array([1.0, -0.45, 0.0]))
 _PALM_NORMAL: Final = np.array([1.0, 0.0, 0.0])
 _THUMB_ABDUCTION_AXIS: Final = np.cross(_THUMB_REST_DIR, _PALM_NORMAL)  # turns the thumb towards +x
+#: The metacarpals' frames (index..little): fixed bones, so built once.
+_R_METACARPAL: Final = tuple(_frame_along(knuckle - base, _PALM_NORMAL)
+                             for knuckle, base in zip(_KNUCKLE, _METACARPAL_BASE, strict=True))
 
 
 def _right_operator_skeleton(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -135,8 +138,6 @@ def _right_operator_skeleton(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray
     for f in range(4):
         mcp_flex, mcp_abd, pip, dip = angles[f + 1]
         base = 5 + 5 * f
-        meta_dir = _KNUCKLE[f] - _METACARPAL_BASE[f]
-        R_meta = _frame_along(meta_dir, _PALM_NORMAL)
         # rx(-a) turns +z towards +y (the thumb side).
         R_prox = rot_x(-(_REST_SPLAY_RAD[f] + _ABDUCTION_TOWARDS_THUMB[f] * mcp_abd)) @ rot_y(mcp_flex)
         R_mid = R_prox @ rot_y(pip)
@@ -146,7 +147,7 @@ def _right_operator_skeleton(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray
         p[base + 2] = p[base + 1] + R_prox[:, 2] * _PHALANX_M[f, 0]
         p[base + 3] = p[base + 2] + R_mid[:, 2] * _PHALANX_M[f, 1]
         p[base + 4] = p[base + 3] + R_dist[:, 2] * _PHALANX_M[f, 2]
-        R[base] = R_meta
+        R[base] = _R_METACARPAL[f]
         R[base + 1], R[base + 2], R[base + 3], R[base + 4] = R_prox, R_mid, R_dist, R_dist
 
     p[25], p[26] = _FOREARM

@@ -13,7 +13,7 @@ from bunny import keys
 from bunny.bus import Counters
 from bunny.codec import encode
 from bunny.messages import HandTrackingFrame
-from bunny.visionpro import STREAM_METHOD
+from bunny.visionpro import STREAM_METHOD, matrix_to_proto
 from bunny.visionpro import handtracking_pb2 as pb
 from bunny.visionpro.replay import ReplayError, ReplayWriter, read_replay
 from bunny_services.pose_bridge.client import handshake
@@ -22,7 +22,7 @@ from bunny_services.pose_bridge.tracking import FramePipeline
 from bunny_services.tools.testing import ServiceProcess, free_tcp_port
 from bunny_services.tools.visionpro_sim.config import SimulatorConfig
 from bunny_services.tools.visionpro_sim.scripts import SCRIPTS, TRACKING_LOSS
-from bunny_services.tools.visionpro_sim.simulator import ScriptedSource, Simulator, cli
+from bunny_services.tools.visionpro_sim.simulator import ScriptedSource, Simulator, build_update, cli
 
 
 def _collect(port: int, request: pb.HandUpdate, seconds: float) -> tuple[list[tuple[float, bytes]], grpc.StatusCode]:
@@ -50,6 +50,23 @@ HELLO = handshake("127.0.0.1", 25000)
 
 
 # ----------------------------------------------------------------------------- the app's behaviour
+@pytest.mark.parametrize("n_left, n_right", [(27, 27), (25, 27), (27, 29)])
+def test_an_update_written_as_wire_bytes_is_the_message_built_field_by_field(n_left: int, n_right: int) -> None:
+    rng = np.random.default_rng(n_left + n_right)
+    head, wrists = rng.normal(size=(4, 4)), {s: rng.normal(size=(4, 4)) for s in ("left", "right")}
+    joints = {"left": rng.normal(size=(n_left, 4, 4)), "right": np.tile(np.eye(4), (n_right, 1, 1))}  # zeros too
+    joints["left"][3, 1, 2] = np.nan
+
+    def hand(side: str) -> pb.Hand:
+        return pb.Hand(wristMatrix=matrix_to_proto(wrists[side]),
+                       skeleton=pb.Skeleton(jointMatrices=[matrix_to_proto(T) for T in joints[side]]))
+
+    built = build_update(head, wrists, joints)
+    assert built == pb.HandUpdate(left_hand=hand("left"), right_hand=hand("right"), Head=matrix_to_proto(head))
+    assert np.isnan(built.left_hand.skeleton.jointMatrices[3].m12)
+    assert len(built.right_hand.skeleton.jointMatrices) == n_right
+
+
 def test_streams_about_200_messages_a_second_of_which_about_90_are_new() -> None:
     with _sim(script="grasp", loop=True) as sim:
         msgs, code = _collect(sim.port, HELLO, seconds=2.5)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import functools
 import logging
 import math
 import signal
@@ -36,7 +37,7 @@ from bunny.human_hand import N_JOINTS, joint_poses
 from bunny.logs import fields, setup_logging
 from bunny.messages import SIDES
 from bunny.service import ConfigError, load_config
-from bunny.visionpro import MIN_STREAMING_VERSION, WEBRTC_INFO_REQUEST, matrix_to_proto
+from bunny.visionpro import MATRIX_FIELDS, MIN_STREAMING_VERSION, WEBRTC_INFO_REQUEST
 from bunny.visionpro import handtracking_pb2 as pb
 from bunny.visionpro import handtracking_pb2_grpc as pb_grpc
 from bunny.visionpro.replay import ReplayFrame, read_replay
@@ -50,12 +51,65 @@ _IDENTITY_JOINTS = np.tile(np.eye(4), (N_JOINTS, 1, 1))
 
 def build_update(T_avp_head: np.ndarray, T_avp_wrist: dict[str, np.ndarray],
                  T_wrist_joints: dict[str, np.ndarray]) -> pb.HandUpdate:
-    """Poses -> the app's HandUpdate."""
-    def hand(side: str) -> pb.Hand:
-        return pb.Hand(wristMatrix=matrix_to_proto(T_avp_wrist[side]),
-                       skeleton=pb.Skeleton(jointMatrices=[matrix_to_proto(T) for T in T_wrist_joints[side]]))
+    """Poses -> the app's HandUpdate.
 
-    return pb.HandUpdate(left_hand=hand("left"), right_hand=hand("right"), Head=matrix_to_proto(T_avp_head))
+    Written as wire bytes into a cached layout (every float present) and parsed once: the same
+    message as one built field by field (tested), at a tenth of the cost of 55 Matrix4x4 objects.
+    """
+    def rows(T: np.ndarray) -> np.ndarray:  # matrices -> (k, 16), row-major as on the wire
+        return np.asarray(T, dtype=np.float64).reshape(-1, 16)
+
+    joints = [rows(T_wrist_joints[side]) for side in SIDES]
+    offsets, template = _update_layout(len(joints[0]), len(joints[1]))
+    values = np.concatenate([rows(T_avp_wrist["left"]), joints[0], rows(T_avp_wrist["right"]), joints[1],
+                             rows(T_avp_head)])
+    buf = template.copy()
+    buf[offsets] = values.astype("<f4").view(np.uint8).reshape(-1, 4)
+    return pb.HandUpdate.FromString(buf.tobytes())
+
+
+_Wire = tuple[bytes, list[int]]  # a message's bytes and the offsets of its float slots
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        out.append(low | 0x80 if n else low)
+        if not n:
+            return bytes(out)
+
+
+def _concat(*parts: _Wire) -> _Wire:
+    data, offsets = b"", []
+    for part, part_offsets in parts:
+        offsets += [len(data) + o for o in part_offsets]
+        data += part
+    return data, offsets
+
+
+def _field(number: int, body: _Wire) -> _Wire:
+    head = _varint(number << 3 | 2) + _varint(len(body[0]))  # wire type 2: length-delimited
+    return head + body[0], [len(head) + o for o in body[1]]
+
+
+def _matrix_wire() -> _Wire:
+    data, offsets = bytearray(), []
+    for number in range(1, len(MATRIX_FIELDS) + 1):  # m00..m33: fields 1..16, wire type 5 (fixed32)
+        data += _varint(number << 3 | 5)
+        offsets.append(len(data))
+        data += bytes(4)
+    return bytes(data), offsets
+
+
+@functools.lru_cache(maxsize=8)
+def _update_layout(n_left: int, n_right: int) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets (k, 4) of each float's bytes, template bytes) of a HandUpdate with these joint counts."""
+    def hand(n: int) -> _Wire:  # Hand: wristMatrix = 1, skeleton = 2 (jointMatrices = 1, repeated)
+        return _concat(_field(1, _matrix_wire()), _field(2, _concat(*[_field(1, _matrix_wire())] * n)))
+
+    data, offsets = _concat(_field(1, hand(n_left)), _field(2, hand(n_right)), _field(3, _matrix_wire()))
+    return np.asarray(offsets)[:, None] + np.arange(4), np.frombuffer(data, dtype=np.uint8).copy()
 
 
 class PoseSource(Protocol):
