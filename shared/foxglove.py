@@ -144,21 +144,19 @@ class ArmHandKinematics:
             q[self._hand_idx] = hand_q_rad
         return q
 
-    def poses(self, q: np.ndarray, names: tuple[str, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """World (position, rotation) of the named frames at configuration ``q``."""
+    def world(self, q: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+        """World poses (n, 4, 4) of the named frames at configuration ``q``."""
         if self.robot is not None:
             n = self.chain.n_arm
-            return [(T[:3, 3].copy(), T[:3, :3].copy()) for T in self.chain.world(q[:n], q[n:], names)]
-        self._pin.forwardKinematics(self.model, self.data, q)
-        self._pin.updateFramePlacements(self.model, self.data)
-        out = []
-        for name in names:
-            M = self.data.oMf[self.frame_ids[name]]
-            out.append((M.translation + self.base_m, M.rotation.copy()))
-        return out
+            return np.array(self.chain.world(q[:n], q[n:], names))
+        self._pin.framesForwardKinematics(self.model, self.data, q)
+        oMf = self.data.oMf
+        T = np.array([oMf[self.frame_ids[name]].homogeneous for name in names])
+        T[:, :3, 3] += self.base_m
+        return T
 
     def positions(self, q: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
-        return np.array([p for p, _ in self.poses(q, names)])
+        return self.world(q, names)[:, :3, 3]
 
 
 def _quat(R: np.ndarray) -> fm.Quaternion:
@@ -193,6 +191,8 @@ def hand_points_world(T_world_wrist: np.ndarray, T_wrist_joints: np.ndarray, sid
     return p_op @ T_world_wrist[:3, :3].T + T_world_wrist[:3, 3]
 
 
+_NO_TURN = fm.Quaternion(x=0, y=0, z=0, w=1)
+_KEYPOINT_SIZE = fm.Vector3(x=0.012, y=0.012, z=0.012)
 _SIDE_COLOR = {"left": fm.Color(r=0.2, g=0.6, b=1.0, a=1.0), "right": fm.Color(r=1.0, g=0.5, b=0.1, a=1.0)}
 
 
@@ -208,6 +208,8 @@ class FoxgloveConverter:
         self._robot_drawn: dict[Side, tuple[int, str]] = {}
         self._robot_bytes: dict[tuple[Side, str], bytes] = {}
         self._kin: dict[Side, ArmHandKinematics] = {}
+        self._tf_ids: dict[Side, list[str]] = {}
+        self._sensors: dict[Side, list[tuple[str, str, fm.Pose]]] = {}
         self.tint = CommandTint()
 
     def kinematics(self, side: Side) -> ArmHandKinematics:
@@ -247,10 +249,13 @@ class FoxgloveConverter:
         kin = self.kinematics(msg.side)
         q = kin.q(msg.arm_q_rad, msg.hand_q_rad)
         ts = stamp(msg.stamp_ns)
-        transforms = [fm.FrameTransform(timestamp=ts, parent_frame_id=WORLD,
-                                        child_frame_id=frame_id(msg.side, name),
-                                        translation=_vec(p), rotation=_quat(R))
-                      for name, (p, R) in zip(kin.frames, kin.poses(q, kin.frames), strict=True)]
+        T_world = kin.world(q, kin.frames)
+        p_world = T_world[:, :3, 3].tolist()
+        wxyz = quat_wxyz_from_matrix(T_world[:, :3, :3]).tolist()  # one pass for every frame
+        transforms = [fm.FrameTransform(timestamp=ts, parent_frame_id=WORLD, child_frame_id=fid,
+                                        translation=fm.Vector3(x=p[0], y=p[1], z=p[2]),
+                                        rotation=fm.Quaternion(x=x, y=y, z=z, w=w))
+                      for fid, p, (w, x, y, z) in zip(self._frame_ids(msg.side), p_world, wxyz, strict=True)]
         yield VizMessage(TF_TOPIC, fm.FrameTransforms, fm.FrameTransforms(transforms=transforms).encode())
         last = self._spheres_ns.get(msg.side)
         if last is None or not 0 <= msg.stamp_ns - last < SPHERES_PERIOD_NS:
@@ -269,22 +274,34 @@ class FoxgloveConverter:
                 self._robot_bytes[key] = robot_links(msg.side, msg.stamp_ns, kin.frames, self.robot, state).encode()
             yield VizMessage(ROBOT_TOPIC, fm.SceneUpdate, self._robot_bytes[key])
 
+    def _frame_ids(self, side: Side) -> list[str]:
+        if side not in self._tf_ids:
+            self._tf_ids[side] = [frame_id(side, name) for name in self.kinematics(side).frames]
+        return self._tf_ids[side]
+
+    def _sensor_layout(self, side: Side) -> list[tuple[str, str, fm.Pose]]:
+        """Each touch sensor's (frame id, entity id, pose on its link), built once per side."""
+        if side not in self._sensors:
+            kin = self.kinematics(side)
+            links = [] if kin.robot is None else kin.robot.spec.hands[side].sensor_links
+            offsets = ([np.zeros(3)] * len(kin.sensor_frames) if kin.robot is None else
+                       [np.asarray(t.xyz_m) if t else np.zeros(3) for t, _ in links])
+            self._sensors[side] = [(frame_id(side, name), f"{side}/{name}/{k}", _pose(offsets[k]))
+                                   for k, name in enumerate(kin.sensor_frames)]
+        return self._sensors[side]
+
     def _tactile(self, msg: TactileFrame) -> VizMessage:
-        counts = msg.fsr_counts.astype(float)
-        kin = self.kinematics(msg.side)
-        sensors = [] if kin.robot is None else kin.robot.spec.hands[msg.side].sensor_links
-        offsets = ([np.zeros(3)] * len(kin.sensor_frames) if kin.robot is None else
-                   [np.asarray(t.xyz_m) if t else np.zeros(3) for t, _ in sensors])
-        entities = []
-        if len(counts) != len(kin.sensor_frames):
+        layout = self._sensor_layout(msg.side)
+        if len(msg.fsr_counts) != len(layout):
             return VizMessage(TACTILE_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=[]).encode())
-        for k, (name, c) in enumerate(zip(kin.sensor_frames, counts, strict=True)):
-            level = min(1.0, c / 1000.0)
+        levels = np.minimum(1.0, msg.fsr_counts / 1000.0).tolist()
+        ts, lifetime = stamp(msg.stamp_ns), fm.Duration(sec=1, nsec=0)
+        entities = []
+        for (fid, eid, pose), level in zip(layout, levels, strict=True):
             size = 0.004 + 0.008 * level
             entities.append(fm.SceneEntity(
-                timestamp=stamp(msg.stamp_ns), frame_id=frame_id(msg.side, name),
-                id=f"{msg.side}/{name}/{k}", frame_locked=True, lifetime=fm.Duration(sec=1, nsec=0),
-                spheres=[fm.SpherePrimitive(pose=_pose(offsets[k]), size=_vec(np.full(3, size)),
+                timestamp=ts, frame_id=fid, id=eid, frame_locked=True, lifetime=lifetime,
+                spheres=[fm.SpherePrimitive(pose=pose, size=fm.Vector3(x=size, y=size, z=size),
                                             color=fm.Color(r=level, g=0.2, b=1.0 - level, a=0.9))]))
         return VizMessage(TACTILE_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=entities).encode())
 
@@ -294,8 +311,8 @@ class FoxgloveConverter:
             hand = getattr(msg, side)
             if not hand.tracked:
                 continue
-            pts = hand_points_world(hand.T_world_wrist, hand.T_wrist_joints, side)
-            line_pts = [fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in pts]
+            pts = hand_points_world(hand.T_world_wrist, hand.T_wrist_joints, side).tolist()
+            line_pts = [fm.Point3(x=x, y=y, z=z) for x, y, z in pts]
             indices = [i for bone in skeleton_bones(len(pts)) for i in bone]
             entities.append(fm.SceneEntity(
                 timestamp=stamp(msg.capture_stamp_ns), frame_id=WORLD, id=f"operator/{side}",
@@ -303,8 +320,8 @@ class FoxgloveConverter:
                 lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=_pose(np.zeros(3)),
                                         thickness=0.004, points=line_pts, indices=indices,
                                         color=_SIDE_COLOR[side])],
-                spheres=[fm.SpherePrimitive(pose=_pose(p), size=_vec(np.full(3, 0.012)), color=_SIDE_COLOR[side])
-                         for p in pts]))
+                spheres=[fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=_NO_TURN),
+                                            size=_KEYPOINT_SIZE, color=_SIDE_COLOR[side]) for x, y, z in pts]))
         return VizMessage(HANDS_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=entities).encode())
 
 

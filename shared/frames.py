@@ -101,12 +101,14 @@ def rot_axis_angle(axis: np.ndarray, angle_rad: float) -> np.ndarray:
 
 
 def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """The unit quaternion (w, x, y, z), w >= 0, of a proper rotation matrix."""
-    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
-    return np.array([w, x, y, z])
+    """The unit quaternion (w, x, y, z), w >= 0, of a proper rotation matrix; (..., 3, 3) -> (..., 4)."""
+    R = np.asarray(R, dtype=np.float64)
+    d0, d1, d2 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    w = np.sqrt(np.maximum(0.0, 1.0 + d0 + d1 + d2)) / 2
+    x = np.copysign(np.sqrt(np.maximum(0.0, 1.0 + d0 - d1 - d2)) / 2, R[..., 2, 1] - R[..., 1, 2])
+    y = np.copysign(np.sqrt(np.maximum(0.0, 1.0 - d0 + d1 - d2)) / 2, R[..., 0, 2] - R[..., 2, 0])
+    z = np.copysign(np.sqrt(np.maximum(0.0, 1.0 - d0 - d1 + d2)) / 2, R[..., 1, 0] - R[..., 0, 1])
+    return np.stack([w, x, y, z], axis=-1)
 
 
 def rotation_angle(R: np.ndarray) -> float:

@@ -11,9 +11,12 @@ import numpy as np
 from robot_files import xarm7_leap
 
 from bunny.foxglove import ROBOT_TOPIC, SPHERES_TOPIC, TF_TOPIC, FoxgloveConverter, VizMessage, schema_of
+from bunny.frames import quat_to_matrix
 from bunny.messages import JointState, TactileFrame
+from bunny.robots import ARM_LINK_NAMES, HAND_JOINT_NAMES
 from bunny.robots.mjscene import scene_spec
 from bunny.robots.robotfile import load_robot
+from bunny.service import DEFAULT_ROBOT
 
 
 def decoded(viz: VizMessage) -> Any:
@@ -66,3 +69,28 @@ def test_tf_of_a_leap_hand_on_an_xarm_agrees_with_the_simulation(tmp_path: Path)
     assert len(touch.entities) == 4 and spheres.entities
     for entity in [*spheres.entities, *touch.entities, *links.entities]:
         assert entity.frame_id in by_frame, entity.frame_id
+
+
+def test_tf_of_the_project_robot_gives_each_link_where_the_simulation_has_it() -> None:
+    robot = load_robot(DEFAULT_ROBOT)
+    conv = FoxgloveConverter()  # the project's robot: Pinocchio's model, not the robot-file chain
+    spec, names = scene_spec(robot)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    side = "right"
+    arm = robot.arm[side]
+    q_arm = np.random.default_rng(7).uniform(np.maximum(arm.lower_rad, -2), np.minimum(arm.upper_rad, 2))
+    for j, v in zip(names.arm_joints[side], q_arm, strict=True):
+        data.qpos[model.joint(j).qposadr[0]] = v
+    mujoco.mj_kinematics(model, data)
+    n_hand = len(HAND_JOINT_NAMES)
+    msg = JointState(side=side, stamp_ns=1, seq=0, arm_q_rad=q_arm, arm_dq_rad_s=np.zeros(7), arm_effort_nm=np.zeros(7),
+                     hand_q_rad=np.zeros(n_hand), hand_dq_rad_s=np.zeros(n_hand), hand_effort=np.zeros(n_hand))
+    tf = decoded(next(v for v in conv.convert("bunny/robot/right/state", msg, 1) if v.topic == TF_TOPIC))
+    by_frame = {t.child_frame_id: t for t in tf.transforms}
+    for link in ARM_LINK_NAMES[1:]:
+        t = by_frame[f"right/{link}"]
+        body = data.body(f"right_{link}")
+        np.testing.assert_allclose([t.translation.x, t.translation.y, t.translation.z], body.xpos, atol=1e-6)
+        w, x, y, z = t.rotation.w, t.rotation.x, t.rotation.y, t.rotation.z
+        np.testing.assert_allclose(quat_to_matrix(np.array([w, x, y, z])), body.xmat.reshape(3, 3), atol=1e-6)

@@ -94,6 +94,8 @@ def test_the_rotation_helpers_agree_with_one_another() -> None:
         assert np.allclose(R, rot_axis_angle(np.array(axis, float), a))
         assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
         assert np.allclose(quat_to_matrix(quat_wxyz_from_matrix(R)), R)
+    batch = np.stack([rot_x(a), rot_z(2.9) @ rot_y(-1.2), np.eye(3)])  # many at once: each as alone
+    assert np.array_equal(quat_wxyz_from_matrix(batch), np.stack([quat_wxyz_from_matrix(R) for R in batch]))
     R = rot_z(0.3) @ rot_y(-0.4) @ rot_x(1.1)  # URDF rpy order
     q = quat_from_rpy(1.1, -0.4, 0.3)
     assert np.allclose(quat_to_matrix(q), R) and np.allclose(rpy_from_quat(q), (1.1, -0.4, 0.3))
