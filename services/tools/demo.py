@@ -29,6 +29,7 @@ import numpy as np
 
 from bunny import keys
 from bunny.bus import Bus, BusConfig, Received, RequestError
+from bunny.codec import DecodeError, decode
 from bunny.errors import BunnyError
 from bunny.messages import (
     SIDES,
@@ -70,6 +71,11 @@ class StartupError(BunnyError, RuntimeError):
     """The pipeline did not come up: a service crash-loops, or is not running in time."""
 
 
+#: The streams the demo decodes: new poses, and the commands and applied commands traced back to them.
+_TRACED = frozenset([keys.HAND_FRAMES.key] + [topic(side=s).key for topic in (
+    keys.HAND_COMMAND, keys.ARM_COMMAND, keys.APPLIED_ARM, keys.APPLIED_HAND) for s in SIDES])
+
+
 class Trace:
     """Everything the demo observes on the bus (Zenoh threads write, the main thread reads)."""
 
@@ -83,18 +89,25 @@ class Trace:
         self.command_ns: dict[str, dict[int, int]] = {f"{k}/{s}": {} for k in ("arm", "hand") for s in SIDES}
         self.stats: dict[str, ServiceStats] = {}
 
-    def on_data(self, r: Received[Message]) -> None:
+    def on_payload(self, key: str, payload: bytes, received_ns: int) -> None:
+        """Every data sample counts (the stream rates); only the streams traced by sequence number
+        are decoded: the demo's own load is on the machine it measures."""
         now = time.monotonic()
+        msg: Message | None = None
+        if key in _TRACED:
+            try:
+                msg = decode(payload)
+            except DecodeError:
+                pass  # the services count their own rejections
         with self.lock:
-            self.counts[r.key] += 1
-            self.first_s.setdefault(r.key, now)
-            self.last_s[r.key] = now
-            msg = r.msg
+            self.counts[key] += 1
+            self.first_s.setdefault(key, now)
+            self.last_s[key] = now
             if isinstance(msg, HandTrackingFrame):
                 self.frame_rx_ns[msg.seq] = msg.receive_stamp_ns
             elif isinstance(msg, ArmJointCommand | HandJointCommand) and msg.source_seq >= 0:
                 kind = "arm" if isinstance(msg, ArmJointCommand) else "hand"
-                stage = self.applied_ns if "/applied/" in r.key else self.command_ns
+                stage = self.applied_ns if "/applied/" in key else self.command_ns
                 stage[f"{kind}/{msg.side}"].setdefault(msg.source_seq, msg.stamp_ns)
 
     def on_stats(self, r: Received[ServiceStats]) -> None:
@@ -225,7 +238,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         with Bus.open(BusConfig(connect=[endpoint], open_timeout_s=30), "demo") as bus:
             alive: set[str] = set()
             bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
-            bus.subscribe_any(keys.DATA, trace.on_data)
+            bus.subscribe_payloads(keys.DATA, trace.on_payload)
             bus.subscribe(keys.ALL_STATS, trace.on_stats)
             wanted = set(names)
             deadline = time.monotonic() + 90
