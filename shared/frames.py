@@ -112,8 +112,10 @@ def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """The angle (rad, 0..π) of the rotation matrix ``R``."""
-    return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    """The angle (rad, 0..π) of the rotation matrix ``R`` (NaN for a non-finite one)."""
+    c = (float(R[0, 0]) + float(R[1, 1]) + float(R[2, 2]) - 1.0) / 2.0
+    # plain floats: a per-frame helper of every service, at a tenth of np.clip's cost (NaN passes the clamp)
+    return math.acos(1.0 if c > 1.0 else -1.0 if c < -1.0 else c)
 
 
 def rotation_axis_angle(R: np.ndarray) -> tuple[np.ndarray | None, float]:
