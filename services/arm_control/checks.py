@@ -216,6 +216,10 @@ class _DistancesKernel:
         self._boxes = np.ascontiguousarray([[*c, *h] for c, h in OBSTACLE_BOXES], dtype=np.float64)
         self._hand = np.ascontiguousarray(hand_pairs, dtype=np.uint8)
         self._n_other = hand_pairs.shape[1]
+        # the bound tables' pointers, taken once (``.ctypes.data`` costs ~1.5 µs a call: a fifth of the kernel)
+        self._tables = (self._pairs.ctypes.data, len(self._pairs), self._moving.ctypes.data, len(self._moving),
+                        self._boxes.ctypes.data, len(self._boxes), FLOOR_Z)
+        self._hand_ptr = self._hand.ctypes.data
 
     def __call__(self, fine: np.ndarray, other_fine: np.ndarray | None, act_m: float,
                  act_env_m: float) -> tuple[float, float, float, float, int]:
@@ -227,10 +231,8 @@ class _DistancesKernel:
         if other is not None and other.shape != (self._n_other, 4):
             raise ValueError(f"other arm's spheres must be ({self._n_other}, 4), got {other.shape}")
         out = np.empty(5)  # per call: the measure may be called from more than one thread
-        self._fn(spheres.ctypes.data, len(spheres), self._pairs.ctypes.data, len(self._pairs), self._moving.ctypes.data,
-                 len(self._moving), self._boxes.ctypes.data, len(self._boxes), FLOOR_Z,
-                 None if other is None else other.ctypes.data, self._n_other, self._hand.ctypes.data,
-                 act_m, act_env_m, out.ctypes.data)
+        self._fn(spheres.ctypes.data, len(spheres), *self._tables, None if other is None else other.ctypes.data,
+                 self._n_other, self._hand_ptr, act_m, act_env_m, out.ctypes.data)
         active = int(out[4]) if np.isfinite(out[4]) else 0  # NaN: every distance is NaN as well
         return float(out[0]), float(out[1]), float(out[2]), float(out[3]), active
 

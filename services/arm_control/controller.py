@@ -227,6 +227,7 @@ class ArmController:
         other = arm_models("right" if side == "left" else "left", config.robot)
         self._other_hand = hand_spheres(other)
         self._coarse_act_other = _coarse_activations(self.models, other, self._act_m, self._act_hand_m)
+        self._last_sigma: tuple[bytes, float] | None = None  # (J's bytes, its σ_min)
 
     @property
     def solvers(self) -> tuple[NlpSolver, ...]:
@@ -273,7 +274,14 @@ class ArmController:
 
     def _measured(self, q: np.ndarray, other_fine: np.ndarray | None) -> tuple[Checks, Measurement]:
         m = self.measure(q, other_fine, self._act_m, self._act_env_m)
-        return Checks(m.self_m, m.other_m, m.env_m, sigma_min(m.J), m.hand_m), m
+        return Checks(m.self_m, m.other_m, m.env_m, self._sigma_min(m.J), m.hand_m), m
+
+    def _sigma_min(self, J: np.ndarray) -> float:
+        """σ_min of J, remembered for the last J: a frame's command is where the next frame starts."""
+        key = J.tobytes()
+        if self._last_sigma is None or self._last_sigma[0] != key:
+            self._last_sigma = (key, sigma_min(J))
+        return self._last_sigma[1]
 
     def _acceptable(self, c: Checks, c_prev: Checks) -> bool:
         return self._refusal(c, c_prev) is None
