@@ -223,8 +223,7 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         # the gloves' serial links exist before the driver opens them
         *services[:haptics], *boards, *services[haptics:],
         ProcessSpec("visionpro-sim", (sys.executable, "-m", "bunny_services.cli", "visionpro-sim",
-                                      "--port", str(avp_port), "--script", script, "--loop"), stdout_to_stderr=True,
-                    nice=NICE["headset"]),
+                                      "--port", str(avp_port), "--script", script, "--loop"), stdout_to_stderr=True),
     ]
     say(f"starting {len(specs)} processes, router {endpoint}, {topology} topology"
         + ("" if boards else " (no emulated glove: needs a checkout's firmware/ and the AVR toolchain)"))

@@ -85,13 +85,12 @@ class ProcessSpec:
 
 
 #: Scheduling: stand-ins for hardware that has its own processor in reality (the emulated glove
-#: boards: an AVR each; the simulated Vision Pro, which the demo runs: at nice 10 it still sent
-#: 87.5 new poses a second on the loaded 2-core VM) yield the CPU to the services. The recorder does not: niced, it fell
+#: boards: an AVR each) yield the CPU to the services. The recorder does not: niced, it fell
 #: seconds behind on a loaded 2-core machine (a backlog to drain at stop, lost on a kill).
 #: The live view is a viewing aid: it yields the CPU to the pipeline too (on the 2-core VM, at
 #: normal priority its 10-20 % of a core raised the arm path's p50 by half: benchmarks/bench_view.py).
 #: Raising niceness needs no privileges.
-NICE: dict[str, int] = {"glove": 10, "headset": 10, "view": 10}
+NICE: dict[str, int] = {"glove": 10, "view": 10}
 
 
 @dataclass(frozen=True)
