@@ -82,27 +82,22 @@ class Trace:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.counts: dict[str, int] = defaultdict(int)
-        self.first_s: dict[str, float] = {}
-        self.last_s: dict[str, float] = {}
         self.frame_rx_ns: dict[int, int] = {}
         self.applied_ns: dict[str, dict[int, int]] = {f"{k}/{s}": {} for k in ("arm", "hand") for s in SIDES}
         self.command_ns: dict[str, dict[int, int]] = {f"{k}/{s}": {} for k in ("arm", "hand") for s in SIDES}
         self.stats: dict[str, ServiceStats] = {}
+        self.stats_at_window: dict[str, ServiceStats] = {}
 
     def on_payload(self, key: str, payload: bytes, received_ns: int) -> None:
-        """Every data sample counts (the stream rates); only the streams traced by sequence number
-        are decoded: the demo's own load is on the machine it measures."""
-        now = time.monotonic()
+        """A sample of a traced stream (the others' rates come from their publishers' counters:
+        the demo's own load, and the router's copies for it, are on the machine it measures)."""
         msg: Message | None = None
-        if key in _TRACED:
-            try:
-                msg = decode(payload)
-            except DecodeError:
-                pass  # the services count their own rejections
+        try:
+            msg = decode(payload)
+        except DecodeError:
+            pass  # the services count their own rejections
         with self.lock:
             self.counts[key] += 1
-            self.first_s.setdefault(key, now)
-            self.last_s[key] = now
             if isinstance(msg, HandTrackingFrame):
                 self.frame_rx_ns[msg.seq] = msg.receive_stamp_ns
             elif isinstance(msg, ArmJointCommand | HandJointCommand) and msg.source_seq >= 0:
@@ -114,9 +109,26 @@ class Trace:
         with self.lock:
             self.stats[r.msg.service] = r.msg
 
+    def sent_rates(self) -> dict[str, float]:
+        """Each data stream's rate [Hz] over the timed window, from its publisher's own count
+        (``sent/<key>`` in its stats, ~1 s apart)."""
+        out: dict[str, float] = {}
+        sent = f"{BusCounter.SENT}/{keys.ROOT}/"
+        with self.lock:
+            for name, now in self.stats.items():
+                before = self.stats_at_window.get(name)
+                if before is None or now.stamp_ns <= before.stamp_ns:
+                    continue
+                dt_s = (now.stamp_ns - before.stamp_ns) * 1e-9
+                for counter, n in now.counters.items():
+                    if counter.startswith(sent) and "/@" not in counter:
+                        out[counter.removeprefix(f"{BusCounter.SENT}/")] = (n - before.counters.get(counter, 0)) / dt_s
+        return dict(sorted(out.items()))
+
     def start_window(self) -> None:
         """Forget the poses so far: what is measured from now on is the timed window's."""
         with self.lock:
+            self.stats_at_window = dict(self.stats)
             self.frame_rx_ns.clear()
             for stage in (self.applied_ns, self.command_ns):
                 for seqs in stage.values():
@@ -132,11 +144,6 @@ class Trace:
         """The services whose latest stats say they are running (or degraded, working)."""
         with self.lock:
             return {name for name, st in self.stats.items() if st.state in ("running", "degraded")}
-
-    def rates(self) -> dict[str, float]:
-        with self.lock:
-            return {k: (n - 1) / (self.last_s[k] - self.first_s[k])
-                    for k, n in sorted(self.counts.items()) if n > 1 and self.last_s[k] > self.first_s[k]}
 
     def reach(self, path: str, from_ns: int, to_ns: int) -> tuple[int, int]:
         """(frames seen received within [from_ns, to_ns], of them applied on every side of ``path``)."""
@@ -238,7 +245,8 @@ def run(script: str, duration_s: float, out_dir: Path, *, quiet: bool = False,
         with Bus.open(BusConfig(connect=[endpoint], open_timeout_s=30), "demo") as bus:
             alive: set[str] = set()
             bus.watch_alive(keys.ALL_ALIVE, lambda k, up: alive.add(k.split("/")[2]) if up else None)
-            bus.subscribe_payloads(keys.DATA, trace.on_payload)
+            for key in sorted(_TRACED):
+                bus.subscribe_payloads(key, trace.on_payload)
             bus.subscribe(keys.ALL_STATS, trace.on_stats)
             wanted = set(names)
             deadline = time.monotonic() + 90
@@ -311,12 +319,12 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
         frames = len(trace.frame_rx_ns)
         reached = {path: len({seq for s in SIDES for seq in trace.applied_ns[f"{path}/{s}"]})
                    for path in ("arm", "hand")}
-        haptic = {s: trace.counts.get(keys.HAPTIC_COMMAND(side=s).key, 0) for s in SIDES}
     g = {name: st.gauges for name, st in stats.items()}
     c = {name: st.counters for name, st in stats.items()}
     arm_g, hand_g, haptics_g = (g.get(name, {}) for name in ("arm-control", "hand-retarget", "haptics-driver"))
+    haptics_c = c.get("haptics-driver", {})
     return {
-        "rates_hz": {k: round(v, 1) for k, v in trace.rates().items()},
+        "rates_hz": {k: round(v, 1) for k, v in trace.sent_rates().items()},
         "latency_ms": {path: {"p50": _pct(x, 50), "p99": _pct(x, 99), "n": len(x)} for path, x in
                        (("hand", hand), ("arm", arm))},
         # the two stages of each path: frame -> command published, command -> applied
@@ -342,7 +350,8 @@ def _summarise(trace: Trace, cpu: dict[str, float], final: EpisodeStatus | None,
                          "min_sphere_dist_mm": 1000 * arm_g.get(per_side(s, ArmGauge.MIN_SPHERE_DIST_M), float("nan")),
                          "sigma_min": arm_g.get(per_side(s, ArmGauge.SIGMA_MIN))} for s in SIDES},
         "arm_engaged": bool(arm_g.get(ArmGauge.ENGAGED, 0.0)),
-        "haptic_frames": haptic,
+        "haptic_frames": {s: int(haptics_c.get(per_key(BusCounter.SENT, keys.HAPTIC_COMMAND(side=s).key), 0))
+                          for s in SIDES},  # (sent since the driver started)
         "solver_compiled": {s: arm_g.get(per_side(s, ArmGauge.SOLVER_COMPILED)) for s in SIDES},
         "glove_boards": {s: {"connected": haptics_g.get(per_side(s, HapticsGauge.BOARD_CONNECTED)),
                              "frames_bad": haptics_g.get(per_side(s, HapticsGauge.BOARD_FRAMES_BAD))} for s in SIDES},
