@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import os
 import subprocess
-import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,9 +44,6 @@ class Scheduling(BaseModel):
                           "a higher one preempts a lower one")
     nice: int = Field(default=0, ge=-20, le=19, description="niceness (normal): below 0, a larger share of the CPU "
                       "than other processes and sooner preemption when woken")
-    gil_switch_s: float = Field(default=0.0005, gt=0, le=0.1, description="Python's thread switch interval "
-                                "(sys.setswitchinterval; Python's default 0.005): how long a thread woken by a "
-                                "message may wait for the interpreter lock while another thread computes")
 
     def describe(self) -> str:
         if self.policy == "normal":
@@ -56,12 +52,8 @@ class Scheduling(BaseModel):
 
 
 def apply_scheduling(sched: Scheduling, log: logging.Logger) -> bool:
-    """Set the calling thread's policy (inherited by the threads it creates) and the process's
-    thread switch interval; False, with a warning, when the kernel refuses the policy."""
-    # A service's threads share one interpreter lock: a command or a frame that arrives while
-    # another thread runs Python (a solve's surroundings, a recording's conversion) waits up to
-    # this long for it, on every hop of the pipeline.
-    sys.setswitchinterval(sched.gil_switch_s)
+    """Set the calling thread's policy (inherited by the threads it creates); False, with a
+    warning, when the kernel refuses it."""
     if sched.policy == "normal" and sched.nice == 0:
         return True
     try:

@@ -36,17 +36,6 @@ def test_normal_scheduling_changes_nothing(caplog: pytest.LogCaptureFixture) -> 
     assert not caplog.records
 
 
-def test_a_service_hands_the_interpreter_lock_over_within_half_a_millisecond() -> None:
-    before = sys.getswitchinterval()
-    try:
-        apply_scheduling(Scheduling(), logging.getLogger("t"))  # normal: the interval still applies
-        assert sys.getswitchinterval() == pytest.approx(0.0005)
-        apply_scheduling(Scheduling(gil_switch_s=0.002), logging.getLogger("t"))
-        assert sys.getswitchinterval() == pytest.approx(0.002)
-    finally:
-        sys.setswitchinterval(before)
-
-
 def test_a_refused_real_time_request_warns_and_the_service_runs_on(monkeypatch: pytest.MonkeyPatch,
                                                                    caplog: pytest.LogCaptureFixture) -> None:
     def refuse(*_: object) -> None:
@@ -62,8 +51,7 @@ def test_a_refused_real_time_request_warns_and_the_service_runs_on(monkeypatch: 
     assert "scheduling (normal nice -5) refused" in caplog.text and "RLIMIT_NICE >= 25" in caplog.text
 
 
-@pytest.mark.parametrize("bad", [{"policy": "idle"}, {"priority": 0}, {"priority": 100}, {"nice": -21}, {"x": 1},
-                                 {"gil_switch_s": 0}])
+@pytest.mark.parametrize("bad", [{"policy": "idle"}, {"priority": 0}, {"priority": 100}, {"nice": -21}, {"x": 1}])
 def test_bad_scheduling_settings_are_refused(bad: dict[str, object]) -> None:
     with pytest.raises(ValidationError):
         Scheduling.model_validate(bad)
