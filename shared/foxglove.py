@@ -159,6 +159,9 @@ class ArmHandKinematics:
         return self.world(q, names)[:, :3, 3]
 
 
+_NO_TURN = fm.Quaternion(x=0, y=0, z=0, w=1)
+
+
 def _quat(R: np.ndarray) -> fm.Quaternion:
     w, x, y, z = quat_wxyz_from_matrix(R)
     return fm.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
@@ -169,8 +172,7 @@ def _vec(p: np.ndarray | tuple[float, ...]) -> fm.Vector3:
 
 
 def _pose(p: np.ndarray, R: np.ndarray | None = None) -> fm.Pose:
-    return fm.Pose(position=_vec(p),
-                   orientation=_quat(R) if R is not None else fm.Quaternion(x=0, y=0, z=0, w=1))
+    return fm.Pose(position=_vec(p), orientation=_quat(R) if R is not None else _NO_TURN)
 
 
 # --------------------------------------------------------------------------- skeleton
@@ -191,7 +193,6 @@ def hand_points_world(T_world_wrist: np.ndarray, T_wrist_joints: np.ndarray, sid
     return p_op @ T_world_wrist[:3, :3].T + T_world_wrist[:3, 3]
 
 
-_NO_TURN = fm.Quaternion(x=0, y=0, z=0, w=1)
 _KEYPOINT_SIZE = fm.Vector3(x=0.012, y=0.012, z=0.012)
 _SIDE_COLOR = {"left": fm.Color(r=0.2, g=0.6, b=1.0, a=1.0), "right": fm.Color(r=1.0, g=0.5, b=0.1, a=1.0)}
 
@@ -320,8 +321,8 @@ class FoxgloveConverter:
                 lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, pose=_pose(np.zeros(3)),
                                         thickness=0.004, points=line_pts, indices=indices,
                                         color=_SIDE_COLOR[side])],
-                spheres=[fm.SpherePrimitive(pose=fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=_NO_TURN),
-                                            size=_KEYPOINT_SIZE, color=_SIDE_COLOR[side]) for x, y, z in pts]))
+                spheres=[fm.SpherePrimitive(pose=_pose(p), size=_KEYPOINT_SIZE, color=_SIDE_COLOR[side])
+                         for p in pts]))
         return VizMessage(HANDS_TOPIC, fm.SceneUpdate, fm.SceneUpdate(entities=entities).encode())
 
 
