@@ -117,6 +117,8 @@ class RobotDriver(Service[RobotDriverConfig]):
         touch_every = max(1, round(cfg.control_hz / cfg.tactile_hz))
         scene_every = max(1, round(cfg.control_hz / cfg.sim.scene_hz)) if self._pub_scene else 0
         tick, last_s = 0, None
+        parts = {f"{side}/{part}" for side in self.sides for part in ("arm", "hand")}
+        sent_since_tick: set[str] = set()  # parts whose applied target went out on arrival since the last state tick
         try:
             while loop.wait(stop, wake=self._arrived):
                 now_s = time.monotonic()
@@ -134,9 +136,15 @@ class RobotDriver(Service[RobotDriverConfig]):
                     publish_touch = not woken and tick % touch_every == 0
                     states = self.driver.read_state() if (publish_state or publish_touch) else None
                 # A newly applied command goes out at once (its stamp is when it reached the
-                # motors); otherwise the applied targets go out with the joint states.
-                if publish_state or new_command:
-                    self._publish_applied(applied, time.time_ns(), None if publish_state else new_command)
+                # motors). At a state tick, a part's applied target goes out only if none did on
+                # arrival since the last tick: each stream at ~state_hz, not state_hz plus the
+                # command rate (at 90 Hz commands, half the driver's messages).
+                if publish_state:
+                    self._publish_applied(applied, time.time_ns(), new_command | (parts - sent_since_tick))
+                    sent_since_tick = set()
+                elif new_command:
+                    self._publish_applied(applied, time.time_ns(), new_command)
+                    sent_since_tick |= new_command
                 if woken:
                     continue
                 if states is not None:
@@ -187,14 +195,14 @@ class RobotDriver(Service[RobotDriverConfig]):
         if ok and reason != "estopped":
             self.log.warning("command rejected: %s (%s), %d more suppressed", key, reason, suppressed)
 
-    def _publish_applied(self, applied: Measured, stamp_ns: int, only: set[str] | None = None) -> None:
-        """The applied targets of every side and part, or ``only`` of those (``side/part`` keys)."""
+    def _publish_applied(self, applied: Measured, stamp_ns: int, only: set[str]) -> None:
+        """The applied targets of ``only`` the ``side/part`` keys named."""
         for side in self.sides:
             arm_q, hand_q = applied[side]
-            if only is None or f"{side}/arm" in only:
+            if f"{side}/arm" in only:
                 self._pub_arm[side].put(ArmJointCommand(side=side, stamp_ns=stamp_ns, q_rad=arm_q,
                                                         source_seq=self._source_seq.get(f"{side}/arm", -1)))
-            if only is None or f"{side}/hand" in only:
+            if f"{side}/hand" in only:
                 self._pub_hand[side].put(HandJointCommand(side=side, stamp_ns=stamp_ns, q_active_rad=hand_q,
                                                           q_full_rad=hand_full_from_active(hand_q),
                                                           source_seq=self._source_seq.get(f"{side}/hand", -1)))
