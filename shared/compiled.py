@@ -1,7 +1,7 @@
 """Generated and hand-written C, compiled once per machine and called on numpy buffers.
 
 CasADi functions (arm-control's solvers and kinematics, hand-retarget's objective) and our own C
-files (arm-control's distances) are compiled with gcc into ``<cache_dir>/<key>/solver.so``,
+files (arm-control's distances) are compiled with gcc into ``<cache_dir>/<key>/solver-<flags>.so``,
 keyed by what the library depends on, built at most once per machine whatever the number of
 tests or processes, and loaded with ctypes (:class:`CFunction`). Without a C compiler callers run
 uncompiled (slower, the same results).
@@ -36,6 +36,20 @@ log = logging.getLogger("bunny.compiled")
 
 class BuildError(BunnyError, RuntimeError):
     """A library could not be generated, compiled or loaded (the message says which step)."""
+
+
+#: gcc's flags for every library (a change builds every library anew: they name its file).
+#: ``-fno-semantic-interposition``: CasADi's generated helpers (``casadi_sq``, ``casadi_fmax``, ...)
+#: are global functions, which gcc may not inline in ``-fPIC`` code (another library could
+#: interpose them): every x² was a call through the PLT. With it the arm's compiled solve took
+#: 0.27-0.29 ms instead of 0.51-0.53 (``bench_arm_control``, full objective, GN-C).
+CFLAGS = ("-O2", "-fPIC", "-fno-semantic-interposition")
+_LIBRARY = f"solver-{hashlib.sha256(' '.join(CFLAGS).encode()).hexdigest()[:8]}.so"
+
+
+def library_path(cache_dir: Path, key: str) -> Path:
+    """Where the library of ``key`` is (or will be) in ``cache_dir``."""
+    return cache_dir / key / _LIBRARY
 
 
 def default_cache_dir(component: str) -> Path:
@@ -76,8 +90,8 @@ def _write(path: Path, text: str) -> None:
 
 
 def _compile_once(label: str, key: str, cache_dir: Path, build: Callable[[Path, Path], None]) -> Path | None:
-    folder = cache_dir / key
-    lib = folder / "solver.so"
+    lib = library_path(cache_dir, key)
+    folder = lib.parent
     if not lib.exists():
         if compiler() is None:
             log.warning("no C compiler (gcc/cc) on PATH: %s runs uncompiled (slower)", label)
@@ -230,7 +244,7 @@ def _build(fn: ca.Function | None, folder: Path, lib: Path,
     # included, so a build never outlives the process that wanted it (a benchmark would otherwise
     # time rows against a compiler still running). The library lands last, by an atomic rename
     # after the source is removed: a reader never sees a half-written one.
-    script = ('"$0" -O2 -fPIC -shared -o "$1" "$2" -lm & cc=$!; '
+    script = (f'"$0" {" ".join(CFLAGS)} -shared -o "$1" "$2" -lm & cc=$!; '
               'while kill -0 $cc 2>/dev/null; do kill -0 "$4" 2>/dev/null || kill -KILL 0; sleep 0.1; done; '
               'wait $cc; rc=$?; rm -f "$2"; '
               'if [ $rc -eq 0 ]; then mv -f "$1" "$3"; else rm -f "$1"; exit $rc; fi')

@@ -324,7 +324,7 @@ def test_compiled_solver_is_cached_and_agrees_with_the_symbolic_one(tmp_path, mo
     ArmController("left", cfg)
     built = sorted(_built_name(b) for b in builds)  # the solver, both arms' safety-filter kinematics, the distances
     assert built == ["arm_gn", "distances", "geometry_left", "geometry_right"]
-    assert len(list(tmp_path.glob("*/solver.so"))) == 4
+    assert len(list(tmp_path.glob("*/solver-*.so"))) == 4
     T = fast.models.fine.T_world_ee(Q_HOME)
     T[:3, 3] += [0.05, -0.03, 0.02]
     a, b = fast.step(Q_HOME, T, dt_s=DT).q_rad, compiled.step(Q_HOME, T, dt_s=DT).q_rad
@@ -350,7 +350,7 @@ def test_ipopt_with_compiled_callbacks_is_built_once_and_agrees_with_uncompiled_
     again = ArmController("left", cfg)
     assert again.solver.compiled and again.solver is not compiled.solver
     assert sorted(_built_name(b) for b in builds) == ["arm_ipopt", "distances", "geometry_left", "geometry_right"]
-    assert len(list(tmp_path.glob("*/solver.so"))) == 4
+    assert len(list(tmp_path.glob("*/solver-*.so"))) == 4
     T0 = plain.models.fine.T_world_ee(Q_HOME)
     q_a, q_b = Q_HOME.copy(), Q_HOME.copy()
     for dp in ([0.05, -0.03, 0.02], [0.0, 0.04, -0.03], [-0.04, 0.0, 0.05], [0.02, 0.02, 0.02]):
@@ -379,7 +379,7 @@ def test_a_solver_missing_from_the_cache_runs_uncompiled_until_its_background_bu
     T[:3, 3] += [0.002, 0.0, 0.0]
     before = ctl.step(Q_HOME, T, dt_s=DT)  # it serves while the build runs
     ctl.solver.builder.join(300)
-    assert ctl.solver.compiled and list(tmp_path.glob("*/solver.so"))
+    assert ctl.solver.compiled and list(tmp_path.glob("*/solver-*.so"))
     after = ctl.step(Q_HOME, T, dt_s=DT)
     assert np.abs(before.q_rad - after.q_rad).max() < 1e-6
     ctl_mod._SOLVERS.clear()
@@ -436,7 +436,7 @@ def test_builds_in_threads_never_change_the_working_directory(tmp_path) -> None:
         t.start()
     while any(t.is_alive() for t in threads):
         seen.add(os.getcwd())
-    assert seen <= {cwd} and len(list(tmp_path.glob("k*/solver.so"))) == 4
+    assert seen <= {cwd} and len(list(tmp_path.glob("k*/solver-*.so"))) == 4
     assert not (Path(cwd) / "solver.c").exists()
 
 
@@ -450,7 +450,7 @@ def test_a_build_dies_with_the_process_that_started_it(tmp_path) -> None:  # typ
     import casadi as ca
     import psutil
 
-    from bunny.compiled import compile_cached
+    from bunny.compiled import compile_cached, library_path
 
     code = ("import casadi as ca, sys, pathlib\n"
             "from bunny.compiled import compile_cached\n"
@@ -483,7 +483,7 @@ def test_a_build_dies_with_the_process_that_started_it(tmp_path) -> None:  # typ
     while left := build_processes():
         assert time.monotonic() - killed < 2.0, f"still running after its process died: {left}"
         time.sleep(0.05)
-    assert not (tmp_path / "k" / "solver.so").exists()
+    assert not library_path(tmp_path, "k").exists()
     x = ca.SX.sym("x", 2)  # the lock is free: the next build goes through
     assert compile_cached(ca.Function("g", [x], [2 * x]), "k2", tmp_path) is not None
 
@@ -869,6 +869,40 @@ def test_the_cache_key_follows_the_objective_itself() -> None:
     assert a.fingerprint() == b.fingerprint()
     c = build_problem(models.fine, models.coarse, ProblemSpec("left", True, True, False, n_other=spec.n_other))
     assert c.fingerprint() != a.fingerprint()
+
+
+@pytest.mark.parametrize("n_other_hand", [0, 3])
+def test_the_gauss_newton_hessian_is_twice_the_residuals_jacobian_squared(n_other_hand: int) -> None:
+    """The solver's Hessian, built through the sphere centres and the ee pose, is 2 JᵣᵀJᵣ of the
+    residuals it minimises: at random joints, targets and other-arm spheres, every term active."""
+    import casadi as ca
+
+    from bunny_services.arm_control.objective import SCALAR_PARAMS, ProblemSpec, build_problem, pack_params
+
+    models, other = arm_models("left"), arm_models("right")
+    spec = ProblemSpec("left", True, True, True, n_other=len(other.coarse.model.spheres), n_other_hand=n_other_hand)
+    prob = build_problem(models.fine, models.coarse, spec)
+    J_r = ca.jacobian(prob.r, prob.x)
+    reference = ca.Function("ref", [prob.x, prob.p], [2 * (J_r.T @ J_r)])
+    hessian = ca.Function("H", [prob.x, prob.p], [prob.H_gn])
+    rng = np.random.default_rng(7)
+    lo, hi = models.fine.model.q_min_rad, models.fine.model.q_max_rad
+    scalars = dict.fromkeys(SCALAR_PARAMS, 1.0) | {"d_act_m": 0.3, "d_act_env_m": 0.3, "d_act_hand_m": 0.2,
+                                                   "d_act_hands_m": 0.2, "lambda_sin": 0.3}
+    active = 0
+    for _ in range(30):
+        q = lo + (hi - lo) * rng.random(7)
+        T = np.eye(4)
+        T[:3, 3] = rng.normal([0.4, 0.2, 0.3], 0.2)
+        others = np.c_[rng.normal([0.4, 0.0, 0.3], 0.3, (spec.n_other, 3)), rng.uniform(0.03, 0.08, spec.n_other)]
+        hands = np.c_[rng.normal([0.4, 0.0, 0.3], 0.2, (n_other_hand, 3)), np.full(n_other_hand, 0.01)]
+        p = pack_params(q_prev=q + rng.normal(0, 0.05, 7), T_target=T, scalars=scalars, other_spheres=others,
+                        n_other=spec.n_other, other_hand_spheres=hands if n_other_hand else None,
+                        n_other_hand=n_other_hand)
+        want, got = np.asarray(reference(q, p)), np.asarray(hessian(q, p))
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+        active += int(np.count_nonzero(np.asarray(ca.Function("r", [prob.x, prob.p], [prob.r])(q, p))))
+    assert active > 30 * 40  # hinge rows active too, not only the IK's and the smoothing's
 
 
 # A side grasp of the pour's cup (a recorded trial): the right hand low beside it, the wrist above

@@ -112,7 +112,7 @@ class Problem:
     def fingerprint(self) -> str:
         """Hash of the problem's expressions (part of the cache key): a library built from any
         other objective is never loaded for this one, whatever the version constants say."""
-        fn = ca.Function("problem", [self.x, self.p], [self.f, self.r])
+        fn = ca.Function("problem", [self.x, self.p], [self.f, self.r, self.H_gn])
         return hashlib.sha256(fn.serialize().encode()).hexdigest()[:16]
 
     @property
@@ -141,71 +141,102 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
     hands_other = ca.SX.sym("hands_other", 4, spec.n_other_hand) if spec.n_other_hand else ca.SX(4, 0)
     p = ca.vertcat(q_prev, p_t, ca.vec(R_t), *sc.values(), ca.vec(other), ca.vec(hands_other))
 
-    res: list[ca.SX] = []
-    scalar = ca.SX(0)
-    dp = kin.p_ee - p_t
-    if spec.ik_form == "squared":
-        res += [ca.sqrt(sc["w_pos"]) * dp, ca.sqrt(sc["w_rot"] / 2) * ca.vec(kin.R_ee - R_t)]
-    else:
-        cos_theta = (ca.trace(R_t.T @ kin.R_ee) - 1) / 2
-        theta = ca.acos(ca.fmin(ca.fmax(cos_theta, -1 + 1e-9), 1 - 1e-9))
-        scalar += sc["paper_pos"] * ca.sqrt(ca.sumsqr(dp) + 1e-12) + sc["paper_rot"] * theta
-    res.append(ca.sqrt(sc["w_smooth"]) * (q - q_prev))
-
-    C, rad = coarse.sphere_centers, coarse.radii_m
-    if spec.collision:
-        dists: list[Any] = []
-        hand_dists: list[Any] = []
-        for i, j in coarse.model.self_pairs:
-            dists.append(ca.norm_2(C[:, i] - C[:, j]) - rad[i] - rad[j])
-        spheres = coarse.model.spheres
-        fixed_height, hand_body = coarse.model.fixed_height_links, coarse.model.hand_body
-        moving = [i for i, s in enumerate(spheres) if s.link not in fixed_height]
-        hinge = spec.collision_form == "hinge"  # (the paper's form keeps every pair, as the paper has it)
-        other_hand = spec.other_hand or tuple(s.body == hand_body for s in spheres)
-        for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
-            for j in range(spec.n_other):
-                hands = (spheres[i].body == hand_body) + other_hand[j]
-                if hinge and hands == 2:
-                    continue  # hand to hand: the filter's fine check
-                d_ij = ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j]
-                (hand_dists if hinge and hands else dists).append(d_ij)
-        d = ca.vertcat(*dists)
-        if hinge:
-            res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_m"] - d))
-            if hand_dists:
-                res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hand_m"] - ca.vertcat(*hand_dists)))
-            if spec.n_other_hand:  # this hand's fine spheres against the other hand's given ones
-                Cf, rf = kin.sphere_centers, kin.radii_m
-                mine = [i for i, s in enumerate(kin.model.spheres) if s.body == kin.model.hand_body]
-                d_hands = [ca.norm_2(Cf[:, i] - hands_other[:3, j]) - rf[i] - hands_other[3, j]
-                         for i in mine for j in range(spec.n_other_hand)]
-                res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hands_m"] - ca.vertcat(*d_hands)))
+    def residuals(p_ee: ca.SX, R_ee: ca.SX, C: ca.SX, Cf: ca.SX, q_: ca.SX) -> tuple[list[ca.SX], ca.SX]:
+        """Every least-squares residual but the singularity's, and the scalar paper terms, from the ee
+        pose, the coarse (C) and fine (Cf) sphere centres and q: called on the kinematics for the cost,
+        and on symbols for the Hessian's structure (below)."""
+        res: list[ca.SX] = []
+        scalar = ca.SX(0)
+        dp = p_ee - p_t
+        if spec.ik_form == "squared":
+            res += [ca.sqrt(sc["w_pos"]) * dp, ca.sqrt(sc["w_rot"] / 2) * ca.vec(R_ee - R_t)]
         else:
-            scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
-    if spec.environment:
-        # The hand works at the table: its and the wrist's coarse enclosing spheres (up to 7 cm) would
-        # hold it centimetres above it, so those bodies use the fine spheres the safety check uses.
-        envs = []
-        near_table = near_table_bodies(kin.model)
-        for kinematics, use in ((coarse, lambda s: s.body not in near_table),
-                                (kin, lambda s: s.body in near_table)):
-            for i, s in enumerate(kinematics.model.spheres):
-                if s.link in kin.model.fixed_height_links or not use(s):
-                    continue
-                c, r_i = kinematics.sphere_centers[:, i], kinematics.radii_m[i]
-                for center, half in OBSTACLE_BOXES:
-                    envs.append(_box_sdf(c, center, half) - r_i)
-                envs.append(c[2] - FLOOR_Z - r_i)
-        res.append(ca.sqrt(sc["w_env"]) * ca.fmax(0, sc["d_act_env_m"] - ca.vertcat(*envs)))
+            cos_theta = (ca.trace(R_t.T @ R_ee) - 1) / 2
+            theta = ca.acos(ca.fmin(ca.fmax(cos_theta, -1 + 1e-9), 1 - 1e-9))
+            scalar += sc["paper_pos"] * ca.sqrt(ca.sumsqr(dp) + 1e-12) + sc["paper_rot"] * theta
+        res.append(ca.sqrt(sc["w_smooth"]) * (q_ - q_prev))
+
+        rad = coarse.radii_m
+        if spec.collision:
+            dists: list[Any] = []
+            hand_dists: list[Any] = []
+            for i, j in coarse.model.self_pairs:
+                dists.append(ca.norm_2(C[:, i] - C[:, j]) - rad[i] - rad[j])
+            spheres = coarse.model.spheres
+            fixed_height, hand_body = coarse.model.fixed_height_links, coarse.model.hand_body
+            moving = [i for i, s in enumerate(spheres) if s.link not in fixed_height]
+            hinge = spec.collision_form == "hinge"  # (the paper's form keeps every pair, as the paper has it)
+            other_hand = spec.other_hand or tuple(s.body == hand_body for s in spheres)
+            for i in moving:  # the other arm: its spheres (world, parameter) against this arm's moving ones
+                for j in range(spec.n_other):
+                    hands = (spheres[i].body == hand_body) + other_hand[j]
+                    if hinge and hands == 2:
+                        continue  # hand to hand: the filter's fine check
+                    d_ij = ca.norm_2(C[:, i] - other[:3, j]) - rad[i] - other[3, j]
+                    (hand_dists if hinge and hands else dists).append(d_ij)
+            d = ca.vertcat(*dists)
+            if hinge:
+                res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_m"] - d))
+                if hand_dists:
+                    res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hand_m"] - ca.vertcat(*hand_dists)))
+                if spec.n_other_hand:  # this hand's fine spheres against the other hand's given ones
+                    rf = kin.radii_m
+                    mine = [i for i, s in enumerate(kin.model.spheres) if s.body == kin.model.hand_body]
+                    d_hands = [ca.norm_2(Cf[:, i] - hands_other[:3, j]) - rf[i] - hands_other[3, j]
+                               for i in mine for j in range(spec.n_other_hand)]
+                    res.append(ca.sqrt(sc["w_col"]) * ca.fmax(0, sc["d_act_hands_m"] - ca.vertcat(*d_hands)))
+            else:
+                scalar += sc["paper_col"] / (ca.sum1(d) + sc["paper_eps"])
+        if spec.environment:
+            # The hand works at the table: its and the wrist's coarse enclosing spheres (up to 7 cm) would
+            # hold it centimetres above it, so those bodies use the fine spheres the safety check uses.
+            envs = []
+            near_table = near_table_bodies(kin.model)
+            for centers, kinematics, use in ((C, coarse, lambda s: s.body not in near_table),
+                                             (Cf, kin, lambda s: s.body in near_table)):
+                for i, s in enumerate(kinematics.model.spheres):
+                    if s.link in kin.model.fixed_height_links or not use(s):
+                        continue
+                    c, r_i = centers[:, i], kinematics.radii_m[i]
+                    for center, half in OBSTACLE_BOXES:
+                        envs.append(_box_sdf(c, center, half) - r_i)
+                    envs.append(c[2] - FLOOR_Z - r_i)
+            res.append(ca.sqrt(sc["w_env"]) * ca.fmax(0, sc["d_act_env_m"] - ca.vertcat(*envs)))
+        return res, scalar
+
+    res, scalar = residuals(kin.p_ee, kin.R_ee, coarse.sphere_centers, kin.sphere_centers, q)
+    r_z = ca.vertcat(*res)
+    r_sin = ca.SX(0, 1)
     if spec.singularity:
         m = ca.sqrt(ca.det(kin.J @ kin.J.T) + 1e-12)
-        res.append(ca.sqrt(sc["w_sin"]) * sc["sin_active"] * ca.fmax(0, 1 - m / sc["lambda_sin"]))
-    r = ca.vertcat(*res)
+        r_sin = ca.sqrt(sc["w_sin"]) * sc["sin_active"] * ca.fmax(0, 1 - m / sc["lambda_sin"])
+    r = ca.vertcat(r_z, r_sin)
     f = ca.sumsqr(r) + scalar
-    Jr = ca.jacobian(r, q)
-    H = 2 * (Jr.T @ Jr)
-    return Problem(spec, q, p, f, r, int(p.numel()), H)
+    return Problem(spec, q, p, f, r, int(p.numel()), _gauss_newton_hessian(kin, coarse, residuals, r_sin))
+
+
+def _gauss_newton_hessian(kin: ArmKinematics, coarse: ArmKinematics, residuals: Any, r_sin: ca.SX) -> ca.SX:
+    """2 JᵣᵀJᵣ, through the quantities the residuals are built from: z = (p_ee, R_ee, the sphere
+    centres, q). With G = ∂r/∂z (a row of a sphere pair touches one or two 3-blocks) and
+    J_z = ∂z/∂q, JᵣᵀJᵣ = J_zᵀ (GᵀG) J_z: the same matrix as ``jacobian(r, q)ᵀ jacobian(r, q)``,
+    in a fifth of the operations (the other arm's pairs share their sphere's 3×7 J_z block
+    instead of each carrying its own row of 7). The singularity residual, a function of q
+    through the ee Jacobian, adds its own row."""
+    q = kin.q_sym
+    z_parts = [kin.p_ee, ca.vec(kin.R_ee), ca.vec(coarse.sphere_centers), ca.vec(kin.sphere_centers), q]
+    syms = [ca.SX.sym(name, e.numel()) for name, e in zip(("p_ee", "R_ee", "C", "Cf", "q"), z_parts, strict=True)]
+    n_c, n_f = coarse.sphere_centers.shape[1], kin.sphere_centers.shape[1]
+    res_s, _ = residuals(syms[0], ca.reshape(syms[1], 3, 3), ca.reshape(syms[2], 3, n_c),
+                         ca.reshape(syms[3], 3, n_f), syms[4])
+    z_sym, z = ca.vertcat(*syms), ca.vertcat(*z_parts)
+    G = ca.jacobian(ca.vertcat(*res_s), z_sym)
+    GtG = ca.substitute(G.T @ G, z_sym, z)
+    J_z = ca.jacobian(z, q)
+    H = J_z.T @ GtG @ J_z
+    if r_sin.numel():
+        j_sin = ca.jacobian(r_sin, q)
+        H += j_sin.T @ j_sin
+    return 2 * H
 
 
 def pack_params(*, q_prev: np.ndarray, T_target: np.ndarray, scalars: dict[str, float],

@@ -19,7 +19,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from bunny.compiled import BuildError, CFunction, compile_cached, compiler, default_cache_dir, function_source
+from bunny.compiled import (BuildError, CFunction, compile_cached, compiler, default_cache_dir, function_source,
+                            library_path)
 from bunny.sched import lower_this_thread
 
 from .objective import Problem
@@ -109,7 +110,7 @@ class NlpSolver:
         self._lam_x: np.ndarray | None = None
         self.builder: threading.Thread | None = None
         if codegen:
-            if background and not (cache / key / "solver.so").exists() and compiler() is not None:
+            if background and not library_path(cache, key).exists() and compiler() is not None:
                 self.builder = threading.Thread(target=self._build_in_background,
                                                 args=(key, cache, source, build_after),
                                                 daemon=True, name=f"build-{self._solver.name()}")
