@@ -307,3 +307,10 @@ _WIRE_DTYPE = {
 def _shape_str(shape: tuple[int | tuple[int, ...] | None, ...] | list[int]) -> str:
     return "(" + ", ".join("N" if n is None else "|".join(map(str, n)) if isinstance(n, tuple) else str(n)
                            for n in shape) + ")"
+
+
+def clip(x: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+    """``np.clip`` (``minimum(maximum(x, lo), hi)``, NaN stays NaN) at half its cost on a joint
+    vector: np.clip's dispatch takes ~4.5 µs on 7 values, the two ufuncs ~2.4. For the hot loops
+    (a control tick clips a dozen vectors)."""
+    return np.minimum(np.maximum(x, lo), hi)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from bunny.arrays import clip
 from bunny.frames import rotation_angle, rotation_axis_angle, slerp
 from bunny.messages import Side
 from bunny.robots.description import XARM7_TELEOP_V_MAX_RAD_S
@@ -310,8 +311,8 @@ class ArmController:
     def bounds(self, q_prev: np.ndarray, dt_s: float, startup: bool) -> tuple[np.ndarray, np.ndarray]:
         s = self.config.safety
         dq = s.plan_speed_fraction * self.v_max * self._tick_s(dt_s) * (s.startup_speed_scale if startup else 1.0)
-        lo = np.clip(self.q_lo, q_prev - dq, q_prev + dq)
-        hi = np.clip(self.q_hi, q_prev - dq, q_prev + dq)
+        lo = clip(self.q_lo, q_prev - dq, q_prev + dq)
+        hi = clip(self.q_hi, q_prev - dq, q_prev + dq)
         return lo, hi
 
     def hold(self, q_prev: np.ndarray, q_other: np.ndarray | None = None) -> ArmStep:
@@ -355,17 +356,17 @@ class ArmController:
         p = pack_params(q_prev=q_prev, T_target=T_goal, scalars=scalars,
                         other_spheres=other_coarse if spec.n_other else None, n_other=spec.n_other,
                         other_hand_spheres=self.nearest_other_hand(m_prev.fine_world, other_fine, k), n_other_hand=k)
-        q0 = np.clip(q_prev, lo, hi)
+        q0 = clip(q_prev, lo, hi)
         out = solver.solve(q0, lo, hi, p)
         q_sol = out.q_rad
         rejected = not np.all(np.isfinite(q_sol))
         if rejected:
             q_sol = q0
-        q_sol = np.clip(q_sol, lo, hi)  # the solver honours bounds to its tolerance: make it exact
+        q_sol = clip(q_sol, lo, hi)  # the solver honours bounds to its tolerance: make it exact
         kept, q_cmd, c_cmd, active, T_cmd = 0.0, q0, None, 0, T_prev
         t, refused_by = 1.0, None  # (the first refusal is the whole step's)
         for _ in range(s.filter_steps):
-            q_try = np.clip(q_prev + t * (q_sol - q_prev), lo, hi)
+            q_try = clip(q_prev + t * (q_sol - q_prev), lo, hi)
             c_try, act, T_try = self._checks(q_try, other_fine)
             refusal = self._refusal(c_try, c_prev)
             if refusal is None:
@@ -397,7 +398,7 @@ class ArmController:
             return replace(st, notes=(f"target not {n} finite numbers: hold",))
         other_fine, _ = self.other_spheres(q_other)
         lo, hi = self.bounds(q_prev, dt_s, startup=False)
-        q_goal = np.clip(q_target, lo, hi)
+        q_goal = clip(q_target, lo, hi)
         c_prev, active_prev = self.checks(q_prev, other_fine)
         t, refused_by = 1.0, None  # (the first refusal is the whole step's)
         for _ in range(self.config.safety.filter_steps):
@@ -483,7 +484,7 @@ class ArmController:
         e = np.r_[T[:3, 3] - T_now[:3, 3], sc.dls_rot_weight_m * w]
         J[3:] *= sc.dls_rot_weight_m
         dq = J.T @ np.linalg.solve(J @ J.T + sc.dls_damping**2 * np.eye(6), e)
-        q_cmd = np.clip(q_prev + dq, lo, hi)
+        q_cmd = clip(q_prev + dq, lo, hi)
         c, active, T_cmd = self._checks(q_cmd, other_fine)
         out = SolveOutput(q_cmd, 1, True, time.perf_counter() - t0, float(e @ e))
         return ArmStep(q_cmd, out, c, 1.0, False, active, float(np.linalg.norm(T_cmd[:3, 3] - T[:3, 3])),

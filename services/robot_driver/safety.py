@@ -36,6 +36,7 @@ from typing import Literal
 
 import numpy as np
 
+from bunny.arrays import clip
 from bunny.messages import Side
 from bunny.robots.robotfile import inset_range
 
@@ -171,7 +172,7 @@ class JointGuard:
         target = self.limits_clip(target_rad)
         scale = self.config.soft_start_scale if self.mode == "soft_start" else 1.0
         max_step = self.limits.v_max_rad_s * scale * min(max(dt_s, 0.0), self.config.max_dt_s)
-        delta = np.clip(target - self.applied_rad, -max_step, max_step)
+        delta = clip(target - self.applied_rad, -max_step, max_step)
         self.applied_rad = self.limits_clip(self.applied_rad + delta)
         if self.mode == "soft_start" \
                 and np.all(np.abs(target - self.applied_rad) <= self.config.soft_start_tolerance_rad):
@@ -180,7 +181,7 @@ class JointGuard:
 
     # -- helpers
     def limits_clip(self, q_rad: np.ndarray) -> np.ndarray:
-        return np.clip(q_rad, self.limits.lower_rad, self.limits.upper_rad)
+        return clip(q_rad, self.limits.lower_rad, self.limits.upper_rad)
 
     def _finite(self, measured_rad: np.ndarray, what: str) -> np.ndarray:
         q = np.asarray(measured_rad, dtype=np.float64).copy()
