@@ -19,8 +19,15 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from bunny.compiled import (BuildError, CFunction, compile_cached, compiler, default_cache_dir, function_source,
-                            library_path)
+from bunny.compiled import (
+    BuildError,
+    CFunction,
+    compile_cached,
+    compiler,
+    default_cache_dir,
+    function_source,
+    library_path,
+)
 from bunny.sched import lower_this_thread
 
 from .objective import Problem
