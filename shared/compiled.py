@@ -42,7 +42,7 @@ class BuildError(BunnyError, RuntimeError):
 #: ``-fno-semantic-interposition``: CasADi's generated helpers (``casadi_sq``, ``casadi_fmax``, ...)
 #: are global functions, which gcc may not inline in ``-fPIC`` code (another library could
 #: interpose them): every x² was a call through the PLT. With it the arm's compiled solve took
-#: 0.27-0.29 ms instead of 0.51-0.53 (``bench_arm_control``, full objective, GN-C).
+#: 0.27-0.31 ms instead of 0.51-0.53 (``bench_arm_control``'s trajectory, full objective, GN-C).
 CFLAGS = ("-O2", "-fPIC", "-fno-semantic-interposition")
 _LIBRARY = f"solver-{hashlib.sha256(' '.join(CFLAGS).encode()).hexdigest()[:8]}.so"
 

@@ -71,7 +71,7 @@ def test_commands_in_applied_commands_states_and_touch_out_at_their_rates(router
         window = [t for t, _ in got if t0 + 0.5 <= t <= t0 + 1.5]
         assert len(window) <= 130, len(window)
     arrived = {m.source_seq for _, m in applied}
-    assert len(arrived) >= 0.8 * seq, (len(arrived), seq)  # every command taken is reported as applied
+    assert len(arrived) >= 0.8 * seq, (len(arrived), seq)  # the commands taken are reported (latest wins: not all)
     assert np.allclose(applied[-1][1].q_rad, target)  # after the soft start: what was asked
     assert applied[-1][1].source_seq > 0
     assert np.degrees(np.abs(states[-1][1].arm_q_rad - target)).max() < 1.0

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -215,13 +216,14 @@ def build_problem(kin: ArmKinematics, coarse: ArmKinematics, spec: ProblemSpec) 
     return Problem(spec, q, p, f, r, int(p.numel()), _gauss_newton_hessian(kin, coarse, residuals, r_sin))
 
 
-def _gauss_newton_hessian(kin: ArmKinematics, coarse: ArmKinematics, residuals: Any, r_sin: ca.SX) -> ca.SX:
+def _gauss_newton_hessian(kin: ArmKinematics, coarse: ArmKinematics,
+                          residuals: Callable[..., tuple[list[ca.SX], ca.SX]], r_sin: ca.SX) -> ca.SX:
     """2 JᵣᵀJᵣ, through the quantities the residuals are built from: z = (p_ee, R_ee, the sphere
     centres, q). With G = ∂r/∂z (a row of a sphere pair touches one or two 3-blocks) and
     J_z = ∂z/∂q, JᵣᵀJᵣ = J_zᵀ (GᵀG) J_z: the same matrix as ``jacobian(r, q)ᵀ jacobian(r, q)``,
-    in a fifth of the operations (the other arm's pairs share their sphere's 3×7 J_z block
-    instead of each carrying its own row of 7). The singularity residual, a function of q
-    through the ee Jacobian, adds its own row."""
+    in two thirds of the operations (85k against 130k for the full objective: the other arm's
+    pairs share their sphere's 3×7 J_z block instead of each carrying its own row of 7). The
+    singularity residual, a function of q through the ee Jacobian, adds its own row."""
     q = kin.q_sym
     z_parts = [kin.p_ee, ca.vec(kin.R_ee), ca.vec(coarse.sphere_centers), ca.vec(kin.sphere_centers), q]
     syms = [ca.SX.sym(name, e.numel()) for name, e in zip(("p_ee", "R_ee", "C", "Cf", "q"), z_parts, strict=True)]
